@@ -1,0 +1,4 @@
+import sys
+from helivs.cli import main
+
+sys.exit(main())

@@ -1,0 +1,122 @@
+"""The direct co-simulation loop: FMU and controller stepped in one process (no MAVLink).
+
+One control period h: read the plant outputs at t_k, give the controller the measurement, apply
+its command as a zero-order hold over [t_k, t_k + h), step the FMU by h. Time is t_k = k h
+(integer step count, no accumulated floating-point drift).
+"""
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from controller.types import Command, Measurement
+
+#: Attitude beyond which a run is declared diverged (rad): the backstepping needs |phi|, |theta| < pi/2.
+ATTITUDE_LIMIT_RAD = math.radians(60.0)
+
+
+def measurement_from_outputs(outputs: dict, t: float) -> Measurement:
+    """Map FMU outputs (docs/fmu_variables.md) to what the controller measures.
+
+    Parameters
+    ----------
+    outputs : dict
+        FMU output name -> value.
+    t : float
+        Time stamp of the outputs, s.
+    """
+    o = outputs
+    return Measurement(
+        t=t,
+        pos_ned=np.array((o["x"], o["y"], o["z"])),
+        vel_ned=np.array((o["vx"], o["vy"], o["vz"])),
+        euler=np.array((o["phi"], o["theta"], o["psi"])),
+        rates_body=np.array((o["p"], o["q"], o["r"])),
+        pixel=np.array((o["img_u"], o["img_v"])) if o["visible"] > 0.5 else None,
+    )
+
+
+def divergence_reason(outputs: dict) -> str | None:
+    """Return why the plant state counts as diverged, or None when it is fine."""
+    for name in ("x", "y", "z", "vx", "vy", "vz", "phi", "theta", "psi", "p", "q", "r"):
+        if not math.isfinite(outputs[name]):
+            return f"non-finite state: {name}"
+    if abs(outputs["phi"]) > ATTITUDE_LIMIT_RAD or abs(outputs["theta"]) > ATTITUDE_LIMIT_RAD:
+        return "attitude beyond limits (|phi| or |theta| > 60 deg)"
+    if outputs["visible"] < 0.5:
+        return "feature lost from view"
+    return None
+
+
+def command_problem(cmd: Command) -> str | None:
+    """Return why a command must not be applied (non-finite values), or None."""
+    values = (cmd.u, *cmd.tau)
+    if not all(math.isfinite(v) for v in values):
+        return "controller produced a non-finite command"
+    return None
+
+
+def run_direct(scenario, out_dir: str | Path, progress=None) -> dict:
+    """Run ``scenario`` with the direct transport; write results to ``out_dir``.
+
+    Parameters
+    ----------
+    scenario : helivs.scenario.Scenario
+    out_dir : path
+    progress : callable(t, image_error_px) or None
+        Called about once per simulated second.
+
+    Returns
+    -------
+    dict
+        The summary written to ``out_dir/summary.json``.
+    """
+    from controller import make_controller
+    from fmu_plant import FMUError, Plant, ensure_fmu
+    from helivs.results import RunRecorder
+
+    fmu = ensure_fmu()
+    h = scenario.period_s
+    n_steps = int(round(scenario.duration_s / h))
+    rec = RunRecorder(out_dir, scenario.targets)
+    ctrl = make_controller(scenario.controller_cfg)
+    diverged, reason = False, "completed"
+    wall0 = time.perf_counter()
+    every = max(1, int(round(1.0 / h)))
+    failure: BaseException | None = None
+    try:
+        with Plant(fmu, scenario.plant_params) as plant:
+            for k in range(n_steps + 1):
+                t = k * h
+                y = plant.outputs()
+                bad = divergence_reason(y)
+                cmd = None if bad else ctrl.step(t, measurement_from_outputs(y, t))
+                err = rec.record(t, y, cmd, ctrl.diagnostics() if cmd is not None else None)
+                if progress is not None and k % every == 0:
+                    progress(t, err)
+                if bad is None and cmd is not None:
+                    bad = command_problem(cmd)
+                if bad:
+                    diverged, reason = True, bad
+                    break
+                if k == n_steps:
+                    break
+                plant.set_inputs(cmd.u, *cmd.tau)
+                try:
+                    plant.do_step(h)
+                except FMUError as exc:
+                    diverged, reason = True, f"plant rejected the step: {exc}"
+                    break
+    except BaseException as exc:  # noqa: BLE001 - record, write what we have, then re-raise
+        diverged, reason, failure = True, f"internal error: {exc!r}", exc
+    finally:
+        rec.close()
+    extra = {"transport": "direct", "wall_time_s": time.perf_counter() - wall0,
+             "scenario": scenario.name, "controller_variant": scenario.controller_cfg.variant}
+    summary = rec.finish(diverged, reason, extra)
+    if failure is not None:
+        raise failure
+    return summary

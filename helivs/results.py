@@ -1,0 +1,141 @@
+"""Run results: streamed ``trajectory.csv``, ``summary.json`` and the paper's figures.
+
+The recorder is transport-agnostic: the direct loop and the MAVLink plant node both feed it
+one row per control period. Rows are flushed to the OS every ``FLUSH_EVERY`` rows so that a
+crash of the process loses at most that many rows; ``finish`` always writes the summary.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from controller.types import Command
+
+#: Plant outputs written to the trajectory, FMU variable names (see docs/fmu_variables.md).
+STATE_COLUMNS = ("x", "y", "z", "vx", "vy", "vz", "phi", "theta", "psi", "p", "q", "r",
+                 "img_u", "img_v", "depth", "visible")
+#: Controller inputs to the plant (FMU input names).
+INPUT_COLUMNS = ("u", "tau_x", "tau_y", "tau_z")
+#: Controller diagnostics (NaN when the controller side did not report them).
+DIAG_COLUMNS = ("theta_hat_norm", "e_norm", "e1_u", "e1_v")
+COLUMNS = ("t",) + STATE_COLUMNS + INPUT_COLUMNS + ("image_error_px",) + DIAG_COLUMNS
+FLUSH_EVERY = 25
+
+
+@dataclass(frozen=True)
+class Targets:
+    """Regulation targets used to score a run: height (NED z, m), yaw (rad), pixel (px)."""
+
+    z_bar: float
+    psi_bar: float
+    y_d: tuple[float, float]
+
+
+def _fmt(v: float) -> str:
+    return repr(float(v))
+
+
+def diag_row(diag: dict | None) -> tuple[float, float, float, float]:
+    """Map a controller ``diagnostics()`` dict onto ``DIAG_COLUMNS`` (NaN where absent)."""
+    if not diag:
+        return (math.nan,) * 4
+    e1 = diag.get("e1")
+    e1u, e1v = (float(e1[0]), float(e1[1])) if e1 is not None else (math.nan, math.nan)
+    return (float(diag.get("theta_hat_norm", math.nan)), float(diag.get("e_norm", math.nan)), e1u, e1v)
+
+
+class RunRecorder:
+    """Stream a run to ``out_dir`` and summarise it.
+
+    Parameters
+    ----------
+    out_dir : path
+        Created if missing. Receives ``trajectory.csv`` now and ``summary.json`` and PNGs at
+        :meth:`finish`.
+    targets : Targets
+        What the run is scored against.
+    """
+
+    def __init__(self, out_dir: str | Path, targets: Targets):
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.targets = targets
+        self._csv = open(self.out_dir / "trajectory.csv", "w", encoding="ascii", newline="\n")
+        self._csv.write(",".join(COLUMNS) + "\n")
+        self._rows: list[tuple[float, ...]] = []
+        self._last_above_1px: float | None = None
+        self._ever_below = False
+        self._max_dz = 0.0
+
+    def record(self, t: float, outputs: dict, command: Command | None, diag: dict | None) -> float:
+        """Append one row; returns the image error |y - y_d| in px (NaN if not visible)."""
+        visible = outputs["visible"] > 0.5
+        err = (math.hypot(outputs["img_u"] - self.targets.y_d[0], outputs["img_v"] - self.targets.y_d[1])
+               if visible else math.nan)
+        if command is None:
+            inputs = (math.nan,) * 4
+        else:
+            inputs = (command.u, command.tau[0], command.tau[1], command.tau[2])
+        row = ((t,) + tuple(float(outputs[c]) for c in STATE_COLUMNS) + tuple(float(v) for v in inputs)
+               + (err,) + diag_row(diag))
+        self._rows.append(row)
+        self._csv.write(",".join(map(_fmt, row)) + "\n")
+        if len(self._rows) % FLUSH_EVERY == 0:
+            self._csv.flush()
+        if not err < 1.0:          # NaN (not visible) counts as not converged
+            self._last_above_1px = t
+        self._max_dz = max(self._max_dz, abs(outputs["z"] - self.targets.z_bar))
+        return err
+
+    def close(self) -> None:
+        """Flush and close the CSV (idempotent)."""
+        if not self._csv.closed:
+            self._csv.flush()
+            os.fsync(self._csv.fileno())
+            self._csv.close()
+
+    def summary(self, diverged: bool, reason: str, extra: dict | None = None) -> dict:
+        """The run's figures of merit (see README, summary.json)."""
+        if not self._rows:
+            base = {"final_image_error_px": None, "time_to_1px_s": None, "max_abs_height_error_m": None,
+                    "final_yaw_rad": None, "final_position_ned_m": None, "sim_time_s": 0.0, "steps": 0}
+        else:
+            last = self._rows[-1]
+            col = {c: i for i, c in enumerate(COLUMNS)}
+            final_err = last[col["image_error_px"]]
+            ttp = None
+            if final_err < 1.0:
+                if self._last_above_1px is None:
+                    ttp = self._rows[0][0]
+                else:
+                    i = next(i for i, r in enumerate(self._rows) if r[0] > self._last_above_1px)
+                    ttp = self._rows[i][0]
+            base = {
+                "final_image_error_px": None if math.isnan(final_err) else final_err,
+                "time_to_1px_s": ttp,
+                "max_abs_height_error_m": self._max_dz,
+                "final_yaw_rad": last[col["psi"]],
+                "final_position_ned_m": [last[col["x"]], last[col["y"]], last[col["z"]]],
+                "sim_time_s": last[0],
+                "steps": len(self._rows) - 1,
+            }
+        base.update({"diverged": bool(diverged), "reason": reason})
+        base.update(extra or {})
+        return base
+
+    def finish(self, diverged: bool, reason: str, extra: dict | None = None, plots: bool = True) -> dict:
+        """Close the CSV, write ``summary.json`` (and the figures); return the summary."""
+        self.close()
+        summary = self.summary(diverged, reason, extra)
+        tmp = self.out_dir / "summary.json.tmp"
+        tmp.write_text(json.dumps(summary, indent=2, allow_nan=False, default=float) + "\n")
+        tmp.replace(self.out_dir / "summary.json")
+        if plots and self._rows:
+            from helivs.plots import write_figures
+            write_figures(np.asarray(self._rows), COLUMNS, self.targets, self.out_dir)
+        return summary
