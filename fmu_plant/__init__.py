@@ -1,0 +1,23 @@
+"""The helicopter plant (paper eqs. 1-5) as an FMI 2.0 FMU (CS + ME), its build and a driver.
+
+>>> from fmu_plant import ensure_fmu, Plant          # doctest: +SKIP
+>>> with Plant(ensure_fmu()) as p:                   # doctest: +SKIP
+...     p.set_inputs(4.5 * 9.81, 0, 0, 0); p.do_step(0.002); p.outputs()["z"]
+"""
+
+from .build import BuildError, build_fmu, ensure_fmu
+from .driver import FMUError, Plant, PlantState
+from .variables import INPUT_NAMES, OUTPUT_NAMES, PARAMETER_DEFAULTS, STATE_NAMES
+
+__all__ = [
+    "build_fmu",
+    "ensure_fmu",
+    "BuildError",
+    "Plant",
+    "PlantState",
+    "FMUError",
+    "INPUT_NAMES",
+    "OUTPUT_NAMES",
+    "PARAMETER_DEFAULTS",
+    "STATE_NAMES",
+]

@@ -77,7 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     for name, module, text in (
             ("bridge", "mavlink_bridge.plant_node", "the plant node: drives the FMU over MAVLink"),
-            ("controller", "mavlink_bridge.controller_node", "the controller process (MAVLink)")):
+            ("controller", "mavlink_bridge.controller_node", "the controller process (MAVLink)"),
+            ("stability", "controller.stability", "linearised stability checks (python-control)")):
         s = sub.add_parser(name, help=text, add_help=False,
                            description=f"{text}; see `helivs {name} --help`.")
         s.add_argument("rest", nargs=argparse.REMAINDER)

@@ -3,9 +3,14 @@
 One control period h: read the plant outputs at t_k, give the controller the measurement, apply
 its command as a zero-order hold over [t_k, t_k + h), step the FMU by h. Time is t_k = k h
 (integer step count, no accumulated floating-point drift).
+
+``scenario.input_delay_s`` adds a pure transport delay of d = round(delay / h) periods: the
+command computed at t_k is applied over [t_{k+d}, t_{k+d+1}); until the first one arrives the
+plant holds the first command (as a link that is late, not one that sends zeros).
 """
 from __future__ import annotations
 
+import collections
 import math
 import time
 from pathlib import Path
@@ -86,6 +91,8 @@ def run_direct(scenario, out_dir: str | Path, progress=None) -> dict:
     diverged, reason = False, "completed"
     wall0 = time.perf_counter()
     every = max(1, int(round(1.0 / h)))
+    delay_steps = int(round(scenario.input_delay_s / h))
+    pending: collections.deque = collections.deque()
     failure: BaseException | None = None
     try:
         with Plant(fmu, scenario.plant_params) as plant:
@@ -93,18 +100,24 @@ def run_direct(scenario, out_dir: str | Path, progress=None) -> dict:
                 t = k * h
                 y = plant.outputs()
                 bad = divergence_reason(y)
-                cmd = None if bad else ctrl.step(t, measurement_from_outputs(y, t))
-                err = rec.record(t, y, cmd, ctrl.diagnostics() if cmd is not None else None)
+                cmd = applied = None
+                if bad is None:
+                    cmd = ctrl.step(t, measurement_from_outputs(y, t))
+                    bad = command_problem(cmd)
+                if bad is None:
+                    if not pending:
+                        pending.extend([cmd] * delay_steps)
+                    pending.append(cmd)
+                    applied = pending.popleft()
+                err = rec.record(t, y, applied, ctrl.diagnostics() if cmd is not None else None)
                 if progress is not None and k % every == 0:
                     progress(t, err)
-                if bad is None and cmd is not None:
-                    bad = command_problem(cmd)
                 if bad:
                     diverged, reason = True, bad
                     break
                 if k == n_steps:
                     break
-                plant.set_inputs(cmd.u, *cmd.tau)
+                plant.set_inputs(applied.u, *applied.tau)
                 try:
                     plant.do_step(h)
                 except FMUError as exc:
@@ -114,7 +127,7 @@ def run_direct(scenario, out_dir: str | Path, progress=None) -> dict:
         diverged, reason, failure = True, f"internal error: {exc!r}", exc
     finally:
         rec.close()
-    extra = {"transport": "direct", "wall_time_s": time.perf_counter() - wall0,
+    extra = {"transport": "direct", "input_delay_s": delay_steps * h, "wall_time_s": time.perf_counter() - wall0,
              "scenario": scenario.name, "controller_variant": scenario.controller_cfg.variant}
     summary = rec.finish(diverged, reason, extra)
     if failure is not None:

@@ -39,7 +39,9 @@ class Scenario:
 
     name : str; plant_params : FMU parameter name -> value (complete: defaults filled in);
     controller_cfg : controller.ControllerConfig; targets : helivs.results.Targets;
-    period_s : control period, s; duration_s : simulated time, s; camera : the true camera.
+    period_s : control period, s; duration_s : simulated time, s; camera : the true camera;
+    input_delay_s : pure delay added between controller and plant inputs, s (rounded to whole
+    control periods; 0 = none), for delay-margin checks.
     """
 
     name: str
@@ -50,6 +52,7 @@ class Scenario:
     duration_s: float
     camera: Camera
     source: str = ""
+    input_delay_s: float = 0.0
 
 
 def resolve_path(spec: str | Path) -> Path:
@@ -122,11 +125,18 @@ def build_scenario(doc: dict, source: str = "") -> Scenario:
                            estimator=estimator, robust=robust)
     period = float(run.get("period_s", 0.002))
     duration = float(run.get("duration_s", 60.0))
-    if not (period > 0 and math.isfinite(period) and duration >= 0 and math.isfinite(duration)):
-        raise ScenarioError(f"[run]: need period_s > 0 and duration_s >= 0, got {period}, {duration}")
+    delay = float(run.get("input_delay_s", 0.0))
+    if not (period > 0 and math.isfinite(period) and duration >= 0 and math.isfinite(duration)
+            and delay >= 0 and math.isfinite(delay)):
+        raise ScenarioError(f"[run]: need period_s > 0, duration_s >= 0 and input_delay_s >= 0, "
+                            f"got {period}, {duration}, {delay}")
+    unknown = set(run) - {"period_s", "duration_s", "input_delay_s"}
+    if unknown:
+        raise ScenarioError(f"[run]: unknown field(s) {sorted(unknown)}")
     return Scenario(name=str(doc.get("name", "scenario")), plant_params=plant, controller_cfg=cfg,
                     targets=results.Targets(targets.z_bar, targets.psi_bar, tuple(targets.y_d)),
-                    period_s=period, duration_s=duration, camera=camera, source=source)
+                    period_s=period, duration_s=duration, camera=camera, source=source,
+                    input_delay_s=delay)
 
 
 def load_scenario(spec: str | Path | None = None, duration_s: float | None = None,

@@ -1,0 +1,560 @@
+"""Thin, typed Python driver for Helicopter.fmu over FMPy (docs/INTERFACES.md, section fmu_plant).
+
+FMPy loads the FMU and drives its life cycle; the hot path (set the 4 inputs, doStep, read all
+outputs) calls the raw ``fmi2SetReal`` / ``fmi2DoStep`` / ``fmi2GetReal`` / ``fmi2GetBoolean``
+symbols of the shared library with preallocated ctypes buffers, which is several times cheaper
+than FMPy's convenience wrappers (they build new ctypes arrays on every call).
+
+Every non-OK status raises :class:`FMUError` carrying the messages the FMU logged during the call.
+"""
+
+from __future__ import annotations
+
+import atexit
+import ctypes
+import math
+import os
+import shutil
+import struct
+import tempfile
+import threading
+from collections.abc import Iterable, Mapping, Sequence
+from ctypes import POINTER, byref, c_double, c_int, c_size_t, c_uint, c_void_p
+from pathlib import Path
+from types import TracebackType
+from typing import Literal
+
+import numpy as np
+
+from .variables import INPUT_NAMES, OUTPUT_NAMES, PARAMETER_DEFAULTS, STATE_NAMES
+
+__all__ = ["Plant", "PlantState", "FMUError"]
+
+_STATUS = {0: "fmi2OK", 1: "fmi2Warning", 2: "fmi2Discard", 3: "fmi2Error", 4: "fmi2Fatal", 5: "fmi2Pending"}
+_STATE_HEADER = struct.Struct("<4sd")  # magic, driver time; then the FMU's own serialized state
+_STATE_MAGIC = b"HVP1"
+
+
+class FMUError(Exception):
+    """An FMI call returned a status other than fmi2OK/fmi2Warning (or the driver was misused).
+
+    ``function`` is the FMI function, ``status`` its status code, ``messages`` the log messages
+    the FMU emitted during the call (the first of them is part of ``str(err)``).
+    """
+
+    def __init__(self, function: str, status: int | None, messages: Sequence[str] = ()):
+        self.function = function
+        self.status = status
+        self.messages = list(messages)
+        st = _STATUS.get(status, str(status)) if status is not None else "error"
+        text = "; ".join(self.messages) if self.messages else "(the FMU logged no message)"
+        super().__init__(f"{function} -> {st}: {text}")
+
+
+# ---------------------------------------------------------------------------------------------
+# extraction cache: one extracted copy per FMU file version and process (several Plants share
+# the same shared library, which is what "no global state in the C code" must make safe)
+
+_extract_lock = threading.Lock()
+_extracted: dict[tuple[str, int, int], str] = {}
+
+
+def _cleanup_extracted() -> None:
+    for d in _extracted.values():
+        shutil.rmtree(d, ignore_errors=True)
+    _extracted.clear()
+
+
+atexit.register(_cleanup_extracted)
+
+
+def _extract(fmu_path: Path) -> str:
+    from fmpy import extract
+
+    st = fmu_path.stat()
+    key = (str(fmu_path), st.st_mtime_ns, st.st_size)
+    with _extract_lock:
+        d = _extracted.get(key)
+        if d is None or not os.path.isdir(d):
+            d = extract(str(fmu_path), tempfile.mkdtemp(prefix="helicopter_fmu_"))
+            _extracted[key] = d
+        return d
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+class PlantState:
+    """An FMU state (fmi2GetFMUstate) owned by one :class:`Plant`; freed with it or on ``free()``."""
+
+    __slots__ = ("_plant", "_ptr", "time")
+
+    def __init__(self, plant: "Plant", ptr: c_void_p, time: float):
+        self._plant = plant
+        self._ptr = ptr
+        self.time = time
+
+    def free(self) -> None:
+        """Release the FMU's memory for this state now (otherwise at Plant.close())."""
+        plant = self._plant
+        if self._ptr is not None and self._ptr.value and plant._fmu is not None:
+            plant._fmu.fmi2FreeFMUstate(plant._fmu.component, byref(self._ptr))
+        self._ptr = None
+        try:
+            plant._states.remove(self)
+        except ValueError:
+            pass
+
+
+class Plant:
+    """The helicopter plant FMU as a context manager.
+
+    >>> with Plant(ensure_fmu()) as p:             # doctest: +SKIP
+    ...     p.set_inputs(4.5 * 9.81, 0.0, 0.0, 0.0)
+    ...     p.do_step(0.002)
+    ...     y = p.outputs()
+
+    ``interface="cs"`` uses FMI 2.0 Co-Simulation (RK4 inside the FMU, sub-steps <= h_max).
+    ``interface="me"`` uses Model Exchange: ``do_step`` then integrates with the same fixed-step
+    RK4 (sub-steps <= h_max, quaternion renormalised after each) in Python, handling the
+    ``visible`` state events at sub-step ends; ME also offers :meth:`derivatives`,
+    :meth:`continuous_states`, :meth:`set_continuous_states` for linearisation, and
+    :meth:`jacobian` works for both.
+    """
+
+    def __init__(
+        self,
+        fmu_path: str | os.PathLike[str],
+        params: Mapping[str, float] | None = None,
+        interface: Literal["cs", "me"] = "cs",
+        instance_name: str = "helicopter",
+        start_time: float = 0.0,
+    ) -> None:
+        from fmpy import read_model_description
+        from fmpy.fmi2 import FMU2Model, FMU2Slave
+
+        if interface not in ("cs", "me"):
+            raise ValueError(f"interface must be 'cs' or 'me', not {interface!r}")
+        self._fmu = None
+        self._states: list[PlantState] = []
+        self._log: list[str] = []
+        self.interface: str = interface
+        self.fmu_path = Path(fmu_path).resolve()
+        self.params: dict[str, float] = {}
+        for k, v in (params or {}).items():
+            if k not in PARAMETER_DEFAULTS:
+                raise KeyError(f"unknown parameter {k!r} (see fmu_plant.PARAMETER_DEFAULTS)")
+            self.params[k] = float(v)
+        self.start_time = float(start_time)
+        self._time = self.start_time
+
+        self.model_description = read_model_description(str(self.fmu_path))
+        md = self.model_description
+        self._vars = {v.name: v for v in md.modelVariables}
+        self.vr: dict[str, int] = {v.name: v.valueReference for v in md.modelVariables}
+        missing = [n for n in (*INPUT_NAMES, *OUTPUT_NAMES) if n not in self.vr]
+        if missing:
+            raise FMUError("Plant", None, [f"the FMU lacks variables {missing}"])
+        unzipdir = _extract(self.fmu_path)
+
+        # logger: keep the messages of the current call
+        from fmpy.fmi2 import (
+            fmi2CallbackAllocateMemoryTYPE,
+            fmi2CallbackFreeMemoryTYPE,
+            fmi2CallbackFunctions,
+            fmi2CallbackLoggerTYPE,
+        )
+        from fmpy import calloc, free
+
+        def _logger(env, instance, status, category, message):  # noqa: ANN001
+            text = message.decode("utf-8", "replace") if message else ""
+            self._log.append(text.replace("%%", "%"))
+            if len(self._log) > 100:
+                del self._log[:50]
+
+        self._logger_cb = fmi2CallbackLoggerTYPE(_logger)
+        self._callbacks = fmi2CallbackFunctions()
+        self._callbacks.logger = self._logger_cb
+        self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        self._callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+
+        cls = FMU2Slave if interface == "cs" else FMU2Model
+        model_id = (md.coSimulation if interface == "cs" else md.modelExchange).modelIdentifier
+        fmu = cls(
+            guid=md.guid,
+            unzipDirectory=unzipdir,
+            modelIdentifier=model_id,
+            instanceName=instance_name,
+        )
+        self._fmu = fmu
+        try:
+            self._call("fmi2Instantiate", lambda: fmu.instantiate(callbacks=self._callbacks))
+        except BaseException:
+            fmu.freeLibrary()
+            self._fmu = None
+            raise
+        self._setup_raw()
+        try:
+            self._initialize()
+        except BaseException:
+            self.close()
+            raise
+
+    # --- plumbing ------------------------------------------------------------------------------
+
+    def _call(self, name: str, fn):  # noqa: ANN001, ANN202
+        from fmpy.fmi1 import FMICallException
+
+        del self._log[:]
+        try:
+            res = fn()
+        except FMICallException as e:
+            raise FMUError(name, e.status, self._log) from None
+        except Exception as e:  # e.g. "Failed to instantiate model"
+            raise FMUError(name, None, [*self._log, str(e)]) from None
+        return res
+
+    def _check(self, name: str, status: int) -> None:
+        if status > 1:
+            raise FMUError(name, status, self._log)
+
+    def _setup_raw(self) -> None:
+        dll = self._fmu.dll
+        comp = c_void_p(self._fmu.component)
+        self._comp = comp
+
+        def fn(name: str, argtypes: list, restype=c_int):  # noqa: ANN001, ANN202
+            f = dll[name]  # a fresh function object (FMPy's cached one keeps its own argtypes)
+            f.argtypes = argtypes
+            f.restype = restype
+            return f
+
+        self._raw_set_real = fn("fmi2SetReal", [c_void_p, POINTER(c_uint), c_size_t, POINTER(c_double)])
+        self._raw_get_real = fn("fmi2GetReal", [c_void_p, POINTER(c_uint), c_size_t, POINTER(c_double)])
+        self._raw_get_bool = fn("fmi2GetBoolean", [c_void_p, POINTER(c_uint), c_size_t, POINTER(c_int)])
+        if self.interface == "cs":
+            self._raw_do_step = fn("fmi2DoStep", [c_void_p, c_double, c_double, c_int])
+        else:
+            self._raw_set_time = fn("fmi2SetTime", [c_void_p, c_double])
+            self._raw_set_x = fn("fmi2SetContinuousStates", [c_void_p, POINTER(c_double), c_size_t])
+            self._raw_get_x = fn("fmi2GetContinuousStates", [c_void_p, POINTER(c_double), c_size_t])
+            self._raw_get_dx = fn("fmi2GetDerivatives", [c_void_p, POINTER(c_double), c_size_t])
+            self._raw_get_z = fn("fmi2GetEventIndicators", [c_void_p, POINTER(c_double), c_size_t])
+
+        self._in_vr = (c_uint * 4)(*(self.vr[n] for n in INPUT_NAMES))
+        self._in_buf = (c_double * 4)()
+        self._n4 = c_size_t(4)
+        real_out = [n for n in OUTPUT_NAMES if self._vars[n].type == "Real"]
+        bool_out = [n for n in OUTPUT_NAMES if self._vars[n].type == "Boolean"]
+        self._real_out_names = tuple(real_out)
+        self._bool_out_names = tuple(bool_out)
+        self._out_vr = (c_uint * len(real_out))(*(self.vr[n] for n in real_out))
+        self._out_buf = (c_double * len(real_out))()
+        self._n_out = c_size_t(len(real_out))
+        self._bout_vr = (c_uint * len(bool_out))(*(self.vr[n] for n in bool_out))
+        self._bout_buf = (c_int * len(bool_out))()
+        self._n_bout = c_size_t(len(bool_out))
+        self._one_vr = (c_uint * 1)()
+        self._one_buf = (c_double * 1)()
+        self._one_ibuf = (c_int * 1)()
+        self._n1 = c_size_t(1)
+        nx = len(STATE_NAMES)
+        self._nx = c_size_t(nx)
+        self._x_buf = (c_double * nx)()
+        self._dx_buf = (c_double * nx)()
+        self._z_buf = (c_double * 5)()
+        self._nz = c_size_t(5)
+        self._h_max = float(self.params.get("h_max", PARAMETER_DEFAULTS["h_max"]))
+
+    def _initialize(self) -> None:
+        fmu = self._fmu
+        self._call("fmi2SetupExperiment", lambda: fmu.setupExperiment(startTime=self.start_time))
+        if self.params:
+            names = list(self.params)
+            self._call(
+                "fmi2SetReal", lambda: fmu.setReal([self.vr[n] for n in names], [self.params[n] for n in names])
+            )
+        self._call("fmi2EnterInitializationMode", fmu.enterInitializationMode)
+        self._call("fmi2ExitInitializationMode", fmu.exitInitializationMode)
+        if self._log:  # fmi2Warning (e.g. inertia violating the triangle inequality)
+            import warnings
+
+            warnings.warn(f"Helicopter FMU: {'; '.join(self._log)}", RuntimeWarning, stacklevel=3)
+        if self.interface == "me":
+            self._event_iteration()
+            self._call("fmi2EnterContinuousTimeMode", fmu.enterContinuousTimeMode)
+            self._read_event_indicators()
+            self._z_prev = list(self._z_buf)
+        self._time = self.start_time
+
+    def _event_iteration(self) -> None:
+        fmu = self._fmu
+        while True:
+            info = self._call("fmi2NewDiscreteStates", fmu.newDiscreteStates)
+            if info[1]:  # terminateSimulation
+                raise FMUError("fmi2NewDiscreteStates", None, ["the FMU asked to terminate"])
+            if not info[0]:  # newDiscreteStatesNeeded
+                break
+
+    def _read_event_indicators(self) -> None:
+        del self._log[:]
+        self._check("fmi2GetEventIndicators", self._raw_get_z(self._comp, self._z_buf, self._nz))
+
+    # --- context manager ----------------------------------------------------------------------
+
+    def __enter__(self) -> "Plant":
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Free every FMU state, the instance and the library handle (idempotent)."""
+        fmu = self._fmu
+        if fmu is None:
+            return
+        for s in list(self._states):
+            s.free()
+        self._states.clear()
+        try:
+            fmu.fmi2FreeInstance(fmu.component)
+        finally:
+            fmu.freeLibrary()
+            self._fmu = None
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    def _alive(self) -> None:
+        if self._fmu is None:
+            raise FMUError("Plant", None, ["the plant is closed"])
+
+    # --- the hot path -------------------------------------------------------------------------
+
+    @property
+    def time(self) -> float:
+        """Simulation time (s) of the plant, start_time + the sum of the steps taken."""
+        return self._time
+
+    def set_inputs(self, u: float, tau_x: float, tau_y: float, tau_z: float) -> None:
+        """Set thrust u [N] and tau [N] (eq. 4). Non-finite values raise FMUError (not applied)."""
+        del self._log[:]
+        b = self._in_buf
+        b[0], b[1], b[2], b[3] = u, tau_x, tau_y, tau_z
+        status = self._raw_set_real(self._comp, self._in_vr, self._n4, b)
+        if status:
+            self._check("fmi2SetReal", status)
+
+    def do_step(self, h: float) -> None:
+        """Advance the plant by h seconds with the inputs held."""
+        if self.interface == "cs":
+            del self._log[:]
+            status = self._raw_do_step(self._comp, self._time, h, 1)
+            if status:
+                self._check("fmi2DoStep", status)
+            self._time += h
+        else:
+            self._me_step(h)
+
+    def outputs(self) -> dict[str, float]:
+        """All outputs of OUTPUT_NAMES by name (``visible`` as 0.0 / 1.0)."""
+        del self._log[:]
+        status = self._raw_get_real(self._comp, self._out_vr, self._n_out, self._out_buf)
+        if status:
+            self._check("fmi2GetReal", status)
+        status = self._raw_get_bool(self._comp, self._bout_vr, self._n_bout, self._bout_buf)
+        if status:
+            self._check("fmi2GetBoolean", status)
+        y = dict(zip(self._real_out_names, self._out_buf[:]))  # slicing: one C-level copy
+        for n, b in zip(self._bool_out_names, self._bout_buf[:]):
+            y[n] = 1.0 if b else 0.0
+        return y
+
+    def outputs_array(self) -> np.ndarray:
+        """The Real outputs (OUTPUT_NAMES without ``visible``, same order) as a new array."""
+        status = self._raw_get_real(self._comp, self._out_vr, self._n_out, self._out_buf)
+        if status:
+            self._check("fmi2GetReal", status)
+        return np.frombuffer(self._out_buf, dtype=np.float64).copy()
+
+    def get(self, name: str) -> float:
+        """Any variable by name (parameters, inputs, outputs, der(...)); Booleans as 0.0/1.0."""
+        v = self._vars.get(name)
+        if v is None:
+            raise KeyError(f"no variable {name!r} in the FMU")
+        self._alive()
+        del self._log[:]
+        self._one_vr[0] = v.valueReference
+        if v.type == "Boolean":
+            self._check("fmi2GetBoolean", self._raw_get_bool(self._comp, self._one_vr, self._n1, self._one_ibuf))
+            return 1.0 if self._one_ibuf[0] else 0.0
+        self._check("fmi2GetReal", self._raw_get_real(self._comp, self._one_vr, self._n1, self._one_buf))
+        return float(self._one_buf[0])
+
+    def set(self, name: str, value: float) -> None:
+        """Set one Real variable by name (inputs; parameters are rejected by the FMU after init)."""
+        v = self._vars.get(name)
+        if v is None:
+            raise KeyError(f"no variable {name!r} in the FMU")
+        self._alive()
+        del self._log[:]
+        self._one_vr[0] = v.valueReference
+        self._one_buf[0] = value
+        self._check("fmi2SetReal", self._raw_set_real(self._comp, self._one_vr, self._n1, self._one_buf))
+
+    # --- FMU state ----------------------------------------------------------------------------
+
+    def get_state(self) -> PlantState:
+        """Snapshot of the complete FMU state (fmi2GetFMUstate) plus the driver's time."""
+        self._alive()
+        ptr = c_void_p()
+        fmu = self._fmu
+        self._call("fmi2GetFMUstate", lambda: fmu.fmi2GetFMUstate(fmu.component, byref(ptr)))
+        s = PlantState(self, ptr, self._time)
+        self._states.append(s)
+        return s
+
+    def set_state(self, state: PlantState) -> None:
+        """Restore a snapshot taken from this plant with :meth:`get_state`."""
+        self._alive()
+        if state._plant is not self or state._ptr is None:
+            raise FMUError("fmi2SetFMUstate", None, ["state of another Plant or already freed"])
+        fmu = self._fmu
+        self._call("fmi2SetFMUstate", lambda: fmu.fmi2SetFMUstate(fmu.component, state._ptr))
+        self._time = state.time
+        if self.interface == "me":
+            self._read_event_indicators()
+            self._z_prev = list(self._z_buf)
+
+    def serialize_state(self) -> bytes:
+        """The current state as bytes: b'HVP1' + the driver time (float64) + the FMU's bytes."""
+        s = self.get_state()
+        try:
+            fmu = self._fmu
+            data = self._call("fmi2SerializeFMUstate", lambda: fmu.serializeFMUstate(s._ptr))
+        finally:
+            s.free()
+        return _STATE_HEADER.pack(_STATE_MAGIC, self._time) + bytes(data)
+
+    def deserialize_state(self, data: bytes) -> None:
+        """Restore a state produced by :meth:`serialize_state` (of any Plant of the same FMU)."""
+        self._alive()
+        if len(data) < _STATE_HEADER.size or data[:4] != _STATE_MAGIC:
+            raise FMUError("fmi2DeSerializeFMUstate", None, ["not a serialized Plant state"])
+        _, t = _STATE_HEADER.unpack_from(data)
+        fmu = self._fmu
+        st = self._call(
+            "fmi2DeSerializeFMUstate", lambda: fmu.deSerializeFMUstate(data[_STATE_HEADER.size :])
+        )
+        tmp = PlantState(self, st, t)
+        try:
+            self.set_state(tmp)
+        finally:
+            tmp.free()
+
+    def reset(self) -> None:
+        """fmi2Reset, then initialise again with the same parameters: t = start_time, inputs 0."""
+        self._alive()
+        fmu = self._fmu
+        self._call("fmi2Reset", fmu.reset)
+        self._initialize()
+
+    # --- linearisation helpers ----------------------------------------------------------------
+
+    def jacobian(self, unknowns: Sequence[str], knowns: Sequence[str]) -> np.ndarray:
+        """d unknowns / d knowns from fmi2GetDirectionalDerivative (knowns: inputs or states;
+        unknowns: Real outputs or der(...)). Shape (len(unknowns), len(knowns))."""
+        self._alive()
+        fmu = self._fmu
+        uvr = [self.vr[n] for n in unknowns]
+        kvr = [self.vr[n] for n in knowns]
+        J = np.empty((len(uvr), len(kvr)))
+        for j, k in enumerate(kvr):
+            J[:, j] = self._call(
+                "fmi2GetDirectionalDerivative", lambda: fmu.getDirectionalDerivative(uvr, [k], [1.0])
+            )
+        return J
+
+    def continuous_states(self) -> np.ndarray:
+        """ME only: the continuous-state vector (order STATE_NAMES)."""
+        self._me_only()
+        del self._log[:]
+        self._check("fmi2GetContinuousStates", self._raw_get_x(self._comp, self._x_buf, self._nx))
+        return np.array(self._x_buf)
+
+    def set_continuous_states(self, x: Iterable[float]) -> None:
+        """ME only: set the continuous-state vector (order STATE_NAMES)."""
+        self._me_only()
+        xs = list(x)
+        if len(xs) != len(STATE_NAMES):
+            raise ValueError(f"need {len(STATE_NAMES)} states")
+        for i, v in enumerate(xs):
+            self._x_buf[i] = v
+        del self._log[:]
+        self._check("fmi2SetContinuousStates", self._raw_set_x(self._comp, self._x_buf, self._nx))
+
+    def derivatives(self) -> np.ndarray:
+        """ME only: the state derivatives at the current state and inputs."""
+        self._me_only()
+        del self._log[:]
+        self._check("fmi2GetDerivatives", self._raw_get_dx(self._comp, self._dx_buf, self._nx))
+        return np.array(self._dx_buf)
+
+    def _me_only(self) -> None:
+        self._alive()
+        if self.interface != "me":
+            raise FMUError("Plant", None, ["only available with interface='me'"])
+
+    def _me_step(self, H: float) -> None:
+        """Fixed-step RK4 over the ME interface, identical in arithmetic to the FMU's CS RK4."""
+        if not (math.isfinite(H) and H >= 0.0):
+            raise FMUError("do_step", None, [f"invalid step {H}"])
+        if H == 0.0:
+            return
+        n = max(1, math.ceil(H / self._h_max * (1.0 - 1e-12)))
+        h = H / n
+        nx = len(STATE_NAMES)
+        comp, xb, dxb = self._comp, self._x_buf, self._dx_buf
+        del self._log[:]
+        self._check("fmi2GetContinuousStates", self._raw_get_x(comp, xb, self._nx))
+        x = np.array(xb)
+        t0 = self._time
+
+        def f(t: float, xv: np.ndarray) -> np.ndarray:
+            self._check("fmi2SetTime", self._raw_set_time(comp, t))
+            xb[:] = xv.tolist()
+            self._check("fmi2SetContinuousStates", self._raw_set_x(comp, xb, self._nx))
+            self._check("fmi2GetDerivatives", self._raw_get_dx(comp, dxb, self._nx))
+            return np.array(dxb)
+
+        for k in range(n):
+            t = t0 + k * h
+            k1 = f(t, x)
+            k2 = f(t + 0.5 * h, x + 0.5 * h * k1)
+            k3 = f(t + 0.5 * h, x + 0.5 * h * k2)
+            k4 = f(t + h, x + h * k3)
+            x = x + h / 6.0 * (k1 + 2.0 * (k2 + k3) + k4)
+            q = x[6:10]
+            x[6:10] = q / math.sqrt(float(q @ q))
+            t_end = t0 + H if k == n - 1 else t + h
+            self._check("fmi2SetTime", self._raw_set_time(comp, t_end))
+            xb[:] = x.tolist()
+            self._check("fmi2SetContinuousStates", self._raw_set_x(comp, xb, nx))
+            enter, _term = self._call("fmi2CompletedIntegratorStep", self._fmu.completedIntegratorStep)
+            self._read_event_indicators()
+            z = list(self._z_buf)
+            if enter or any((a > 0) != (b > 0) or (a >= 0) != (b >= 0) for a, b in zip(z, self._z_prev)):
+                fmu = self._fmu
+                self._call("fmi2EnterEventMode", fmu.enterEventMode)
+                self._event_iteration()
+                self._call("fmi2EnterContinuousTimeMode", fmu.enterContinuousTimeMode)
+            self._z_prev = z
+        self._time = t0 + H

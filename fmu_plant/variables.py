@@ -1,0 +1,225 @@
+"""Single source of truth for the plant FMU's variables.
+
+The build (:mod:`fmu_plant.build`) generates both ``modelDescription.xml`` and the C header
+``variables_gen.h`` (value references, start values, names) from :data:`VARIABLES`, and
+``docs/fmu_variables.md`` is written from it too (``python -m fmu_plant docs``).
+
+Value references are assigned here once, in table order: all Real variables first (parameters,
+inputs, outputs, state derivatives), then the single Boolean output ``visible``. The C code only
+ever uses the generated ``VR_<name>`` macros, never literal numbers.
+
+Paper = ../shared/paper.md, eqs. 1-5; DESIGN.md documents the choices for P, tau, c1 and c2.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+__all__ = [
+    "Variable",
+    "VARIABLES",
+    "STATE_NAMES",
+    "INPUT_NAMES",
+    "OUTPUT_NAMES",
+    "PARAMETER_DEFAULTS",
+    "UNITS",
+    "C_Q",
+    "D_Q",
+    "by_name",
+]
+
+# --- derived defaults (paper Section IV + DESIGN.md) ------------------------------------------
+M = 4.5
+G = 9.81
+C_Q = 0.00445  # main-rotor reaction torque coefficient, Q(u) = C_Q u^1.5 + D_Q  [N m / N^1.5]
+D_Q = 0.63  # main-rotor reaction torque offset [N m]
+# Q(u) linearised at hover u* = m g: Q ~ c1 u + c2
+C1 = 1.5 * C_Q * math.sqrt(M * G)
+C2 = C_Q * (M * G) ** 1.5 + D_Q - C1 * M * G
+S = math.sqrt(0.5)  # exact 1/sqrt(2) so that Rc is orthonormal to ~1e-16
+
+
+@dataclass(frozen=True)
+class Variable:
+    name: str
+    causality: str  # parameter | input | output | local
+    variability: str  # fixed | continuous | discrete
+    unit: str
+    description: str
+    symbol: str  # symbol in the paper / DESIGN.md
+    start: float | None = None
+    type: str = "Real"  # Real | Boolean
+    derivative_of: str | None = None  # for state derivatives: name of the state
+    vr: int = -1  # assigned below
+
+    @property
+    def initial(self) -> str:
+        if self.causality in ("parameter", "input"):
+            return "exact"
+        return "calculated"
+
+
+def _p(name: str, start: float, unit: str, symbol: str, description: str) -> Variable:
+    return Variable(name, "parameter", "fixed", unit, description, symbol, float(start))
+
+
+_PARAMS = [
+    _p("m", M, "kg", "m", "helicopter mass"),
+    _p("g", G, "m/s2", "g", "gravitational acceleration (along +z NED, i.e. down)"),
+    _p("Ixx", 0.17, "kg.m2", "I_11", "inertia about body x (I = diag(Ixx, Iyy, Izz))"),
+    _p("Iyy", 0.15, "kg.m2", "I_22", "inertia about body y"),
+    _p("Izz", 0.1, "kg.m2", "I_33", "inertia about body z"),
+    _p("l1", 0.232, "m", "l_1 (P_11, P_22)", "main-rotor hub height above the centre of mass"),
+    _p("l2", 0.735, "m", "l_2 (P_33)", "tail-rotor arm (behind the centre of mass)"),
+    _p("l3", 0.0567, "m", "l_3 (-P_13)", "tail-rotor height above the centre of mass"),
+    _p("c1", C1, "m", "c_1", "reaction-torque slope, 1.5 cQ sqrt(m g), cQ = 0.00445"),
+    _p("c2", C2, "N.m", "c_2", "reaction-torque offset, cQ (m g)^1.5 + DQ - c1 m g, DQ = 0.63"),
+    _p("a_u", 871.0, "px", "a_u (N)", "focal length in pixels, image u axis"),
+    _p("a_v", 882.0, "px", "a_v (N)", "focal length in pixels, image v axis"),
+    _p("u0", 382.0, "px", "u_0 (N)", "principal point u"),
+    _p("v0", 280.0, "px", "v_0 (N)", "principal point v"),
+    _p("img_width", 768.0, "px", "-", "image width: visible needs 0 <= img_u < img_width"),
+    _p("img_height", 576.0, "px", "-", "image height: visible needs 0 <= img_v < img_height"),
+]
+_RC = [[-S, 0.0, S], [0.0, -1.0, 0.0], [S, 0.0, S]]
+for _i in range(3):
+    for _j in range(3):
+        _PARAMS.append(
+            _p(
+                f"Rc_{_i + 1}{_j + 1}",
+                _RC[_i][_j],
+                "1",
+                f"T_c rotation ({_i + 1},{_j + 1})",
+                f"camera orientation in the body frame, row {_i + 1} column {_j + 1} "
+                "(columns = camera axes in body axes; must be a proper rotation)",
+            )
+        )
+for _k, _v in zip("xyz", (0.4, 0.0, 0.2)):
+    _PARAMS.append(_p(f"tc_{_k}", _v, "m", f"T_c translation {_k}", f"camera position in the body frame, {_k}"))
+for _k, _v in zip("xyz", (50.0, -50.0, -10.0)):
+    _PARAMS.append(_p(f"feat_{_k}", _v, "m", f"^i x_{_k}", f"feature point G in NED, {_k}"))
+for _k, _v in zip("xyz", (13.0, -55.0, -55.0)):
+    _PARAMS.append(_p(f"{_k}0", _v, "m", f"^i xi_{_k}(0)", f"initial NED position {_k}"))
+for _k in "xyz":
+    _PARAMS.append(_p(f"v{_k}0", 0.0, "m/s", f"^i v_{_k}(0)", f"initial NED velocity {_k}"))
+for _k, _s in (("phi", "phi"), ("theta", "theta"), ("psi", "psi")):
+    _PARAMS.append(_p(f"{_k}0", 0.0, "rad", f"{_s}(0)", f"initial ZYX Euler angle {_k}"))
+for _k in "pqr":
+    _PARAMS.append(_p(f"{_k}0", 0.0, "rad/s", f"omega_{_k}(0)", f"initial body rate {_k}"))
+_PARAMS.append(
+    _p("h_max", 0.0005, "s", "-", "longest internal RK4 sub-step inside fmi2DoStep (co-simulation)")
+)
+
+_INPUTS = [
+    Variable("u", "input", "continuous", "N", "main-rotor thrust (along -z body)", "u", 0.0),
+    Variable("tau_x", "input", "continuous", "N", "tau_1 = u b1s: lateral flapping x thrust", "tau_1", 0.0),
+    Variable("tau_y", "input", "continuous", "N", "tau_2 = u a1s: longitudinal flapping x thrust", "tau_2", 0.0),
+    Variable("tau_z", "input", "continuous", "N", "tau_3 = T_T: tail-rotor thrust", "tau_3", 0.0),
+]
+
+
+def _o(name: str, unit: str, symbol: str, description: str, type_: str = "Real") -> Variable:
+    variability = "continuous" if type_ == "Real" else "discrete"
+    return Variable(name, "output", variability, unit, description, symbol, None, type_)
+
+
+_OUTPUTS_REAL = [
+    _o("x", "m", "^i xi_x", "NED position north (continuous state)"),
+    _o("y", "m", "^i xi_y", "NED position east (continuous state)"),
+    _o("z", "m", "^i xi_z", "NED position down (continuous state)"),
+    _o("vx", "m/s", "^i v_x", "NED velocity north (continuous state)"),
+    _o("vy", "m/s", "^i v_y", "NED velocity east (continuous state)"),
+    _o("vz", "m/s", "^i v_z", "NED velocity down (continuous state)"),
+    _o("phi", "rad", "phi (eta_1)", "roll, ZYX Euler from the quaternion"),
+    _o("theta", "rad", "theta (eta_2)", "pitch, ZYX Euler from the quaternion"),
+    _o("psi", "rad", "psi (eta_3)", "yaw, ZYX Euler from the quaternion"),
+    _o("p", "rad/s", "omega_x", "body rate about x (continuous state)"),
+    _o("q", "rad/s", "omega_y", "body rate about y (continuous state)"),
+    _o("r", "rad/s", "omega_z", "body rate about z (continuous state)"),
+    _o("qw", "1", "R (quaternion)", "attitude quaternion body->NED, scalar part (continuous state)"),
+    _o("qx", "1", "R (quaternion)", "attitude quaternion body->NED, x (continuous state)"),
+    _o("qy", "1", "R (quaternion)", "attitude quaternion body->NED, y (continuous state)"),
+    _o("qz", "1", "R (quaternion)", "attitude quaternion body->NED, z (continuous state)"),
+    _o("img_u", "px", "y_1", "feature pixel u (eq. 5); the projection even when not visible, 0 if depth == 0"),
+    _o("img_v", "px", "y_2", "feature pixel v (eq. 5); the projection even when not visible, 0 if depth == 0"),
+    _o("depth", "m", "c_z", "feature depth along the optical axis (eq. 5)"),
+    _o("acc_x", "m/s2", "-", "specific force, body x (accelerometer)"),
+    _o("acc_y", "m/s2", "-", "specific force, body y (accelerometer)"),
+    _o("acc_z", "m/s2", "-", "specific force, body z (accelerometer); -g in hover"),
+]
+
+STATE_NAMES: tuple[str, ...] = (
+    "x", "y", "z", "vx", "vy", "vz", "qw", "qx", "qy", "qz", "p", "q", "r",
+)  # fmt: skip
+
+_DERIVATIVES = [
+    Variable(
+        f"der({s})",
+        "local",
+        "continuous",
+        next(o.unit for o in _OUTPUTS_REAL if o.name == s) + "/s"
+        if s not in ("qw", "qx", "qy", "qz")
+        else "1/s",
+        f"time derivative of {s}",
+        {"x": "eq. 1", "y": "eq. 1", "z": "eq. 1", "vx": "eq. 2", "vy": "eq. 2", "vz": "eq. 2",
+         "p": "eq. 4", "q": "eq. 4", "r": "eq. 4"}.get(s, "eq. 3"),
+        derivative_of=s,
+    )
+    for s in STATE_NAMES
+]  # fmt: skip
+
+_BOOL_OUTPUTS = [
+    _o(
+        "visible",
+        "",
+        "-",
+        "feature in front of the camera (depth > 0) and inside the image",
+        "Boolean",
+    )
+]
+
+
+def _assign() -> list[Variable]:
+    out: list[Variable] = []
+    for vr, v in enumerate(_PARAMS + _INPUTS + _OUTPUTS_REAL + _DERIVATIVES + _BOOL_OUTPUTS):
+        out.append(Variable(**{**v.__dict__, "vr": vr}))
+    return out
+
+
+VARIABLES: tuple[Variable, ...] = tuple(_assign())
+_BY_NAME = {v.name: v for v in VARIABLES}
+
+
+def by_name(name: str) -> Variable:
+    return _BY_NAME[name]
+
+
+INPUT_NAMES: tuple[str, ...] = tuple(v.name for v in VARIABLES if v.causality == "input")
+# the order of the issue / INTERFACES.md (value references are ordered differently: Booleans last)
+OUTPUT_NAMES: tuple[str, ...] = tuple(
+    "x y z vx vy vz phi theta psi p q r qw qx qy qz img_u img_v depth visible acc_x acc_y acc_z".split()
+)
+assert set(OUTPUT_NAMES) == {v.name for v in VARIABLES if v.causality == "output"}
+PARAMETER_DEFAULTS: dict[str, float] = {
+    v.name: float(v.start) for v in VARIABLES if v.causality == "parameter"  # type: ignore[arg-type]
+}
+
+# unit name -> SI base-unit exponents (FMI 2.0 BaseUnit attributes); None = no BaseUnit element
+UNITS: dict[str, dict[str, int] | None] = {
+    "kg": {"kg": 1},
+    "m": {"m": 1},
+    "s": {"s": 1},
+    "N": {"kg": 1, "m": 1, "s": -2},
+    "N.m": {"kg": 1, "m": 2, "s": -2},
+    "kg.m2": {"kg": 1, "m": 2},
+    "m/s": {"m": 1, "s": -1},
+    "m/s2": {"m": 1, "s": -2},
+    "m/s/s": {"m": 1, "s": -2},
+    "rad": {"rad": 1},
+    "rad/s": {"rad": 1, "s": -1},
+    "rad/s/s": {"rad": 1, "s": -2},
+    "1/s": {"s": -1},
+    "1": {},
+    "px": None,
+}
