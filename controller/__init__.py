@@ -1,0 +1,32 @@
+"""helivs controller: pure-math adaptive visual servoing of the paper, baselines, robust variant.
+
+``make_controller(cfg) -> Controller`` with ``step(t, meas) -> Command``, ``reset()``,
+``diagnostics() -> dict``.  See docs/INTERFACES.md and the module docstrings.
+"""
+from __future__ import annotations
+
+from .config import (VARIANTS, ControllerConfig, EstimatorOptions, Gains, RobustOptions,
+                     Targets, VehicleModel)
+from .types import Command, Measurement
+
+__all__ = ["make_controller", "ControllerConfig", "EstimatorOptions", "Gains", "RobustOptions",
+           "Targets", "VehicleModel", "VARIANTS", "Command", "Measurement"]
+
+
+def make_controller(cfg: ControllerConfig):
+    """Build the controller of ``cfg.variant``.
+
+    Only "ibvs-calibrated" may be given ``cfg.true_camera``; for every other variant it is
+    refused (ValueError), so those controllers can only ever see theta0.
+    """
+    if cfg.variant not in VARIANTS:
+        raise ValueError(f"unknown variant {cfg.variant!r}; expected one of {VARIANTS}")
+    if cfg.mode not in ("torque", "rate"):
+        raise ValueError(f"unknown mode {cfg.mode!r}")
+    if cfg.variant != "ibvs-calibrated" and cfg.true_camera is not None:
+        raise ValueError(f"variant {cfg.variant!r} must not be given the true camera")
+    if cfg.variant == "robust":
+        from .robust import RobustController
+        return RobustController(cfg)
+    from .paper import PaperController
+    return PaperController(cfg)

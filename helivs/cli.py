@@ -39,11 +39,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 1 if summary.get("diverged") else 0
 
 
-def _cmd_forward(module: str):
-    def run(args: argparse.Namespace) -> int:
-        import importlib
-        return importlib.import_module(module).main(args.rest)
-    return run
+#: Subcommands that are whole programs of their own: ``helivs NAME ARGS`` = ``NAME`` module's main(ARGS).
+FORWARDED = {
+    "bridge": ("mavlink_bridge.plant_node", "the plant node: drives the FMU over MAVLink"),
+    "controller": ("mavlink_bridge.controller_node", "the controller process (MAVLink)"),
+    "stability": ("controller.stability", "linearised stability checks (python-control)"),
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -75,18 +76,16 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("-q", "--quiet", action="store_true", help="no progress line")
     r.set_defaults(func=_cmd_run)
 
-    for name, module, text in (
-            ("bridge", "mavlink_bridge.plant_node", "the plant node: drives the FMU over MAVLink"),
-            ("controller", "mavlink_bridge.controller_node", "the controller process (MAVLink)"),
-            ("stability", "controller.stability", "linearised stability checks (python-control)")):
-        s = sub.add_parser(name, help=text, add_help=False,
-                           description=f"{text}; see `helivs {name} --help`.")
-        s.add_argument("rest", nargs=argparse.REMAINDER)
-        s.set_defaults(func=_cmd_forward(module))
+    for name, (module, text) in FORWARDED.items():
+        sub.add_parser(name, help=text, add_help=False, description=f"{text}; see `helivs {name} --help`.")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in FORWARDED:
+        import importlib
+        return importlib.import_module(FORWARDED[argv[0]][0]).main(argv[1:])
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(name)s %(levelname)s: %(message)s")

@@ -1,8 +1,9 @@
 """Run results: streamed ``trajectory.csv``, ``summary.json`` and the paper's figures.
 
 The recorder is transport-agnostic: the direct loop and the MAVLink plant node both feed it
-one row per control period. Rows are flushed to the OS every ``FLUSH_EVERY`` rows so that a
-crash of the process loses at most that many rows; ``finish`` always writes the summary.
+one row per control period. The CSV is line-buffered: every row reaches the OS as one whole
+line when it is recorded, so a killed process loses no recorded row (and leaves no half line);
+``finish`` always writes the summary.
 """
 from __future__ import annotations
 
@@ -24,7 +25,6 @@ INPUT_COLUMNS = ("u", "tau_x", "tau_y", "tau_z")
 #: Controller diagnostics (NaN when the controller side did not report them).
 DIAG_COLUMNS = ("theta_hat_norm", "e_norm", "e1_u", "e1_v")
 COLUMNS = ("t",) + STATE_COLUMNS + INPUT_COLUMNS + ("image_error_px",) + DIAG_COLUMNS
-FLUSH_EVERY = 25
 
 
 @dataclass(frozen=True)
@@ -65,7 +65,8 @@ class RunRecorder:
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.targets = targets
-        self._csv = open(self.out_dir / "trajectory.csv", "w", encoding="ascii", newline="\n")
+        self._csv = open(self.out_dir / "trajectory.csv", "w", encoding="ascii", newline="\n",
+                         buffering=1)
         self._csv.write(",".join(COLUMNS) + "\n")
         self._rows: list[tuple[float, ...]] = []
         self._last_above_1px: float | None = None
@@ -85,8 +86,6 @@ class RunRecorder:
                + (err,) + diag_row(diag))
         self._rows.append(row)
         self._csv.write(",".join(map(_fmt, row)) + "\n")
-        if len(self._rows) % FLUSH_EVERY == 0:
-            self._csv.flush()
         if not err < 1.0:          # NaN (not visible) counts as not converged
             self._last_above_1px = t
         self._max_dz = max(self._max_dz, abs(outputs["z"] - self.targets.z_bar))

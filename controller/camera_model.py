@@ -1,0 +1,178 @@
+"""Camera model of the paper: projection matrix N, parameter vector theta_p (eq. 7), the
+depth-independent interaction matrix A (eq. 6) and its linear parameterisations (eqs. 33, 35).
+
+Conventions (docs/INTERFACES.md): R maps body -> NED, ``xi`` is the NED position of the centre of
+mass, ``x`` the NED position of the feature, ``p_b = R^T (x - xi)`` the feature in body axes.
+
+Projection (eq. 5): ``cz [y; 1] = N [p_b; 1]`` with ``N = K [Rc^T, -Rc^T tc]`` (3x4) where
+``Rc`` (3x3) holds the camera axes (columns) in body axes and ``tc`` the camera centre in body
+axes, m.  N is defined up to scale; the paper fixes ``n33 = 1``.
+
+Parameter layout (39 entries, 0-based indices)::
+
+    theta39[9 k + 3 j + l] = n_kj * x_l      k, j, l in 0..2   (27 products, (k, j, l) order)
+    theta39[27 + 4 k + j]  = n_kj            k in 0..2, j in 0..3   (n11..n14, n21..n24, n31..n34)
+
+The paper's 38-vector (eq. 7) is theta39 without n33 (index ``I_N33`` = 37), n33 := 1.
+
+Every function below is *exactly linear* in theta39.  With n33 fixed to 1 the 38-parameter forms
+are therefore affine: ``f(theta39) = F[:, FREE38] @ theta38 + F[:, I_N33] * 1``.  This is the
+offset term that PAPER-NOTES.md warns about (confirmed here and in the tests): eqs. 33 and 35 as
+printed (``Y1 theta``, ``W theta``) hold only with that offset when n33 is not estimated.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+I_N33 = 37                                      # index of n33 in theta39
+FREE38 = np.array([i for i in range(39) if i != I_N33])
+
+
+def skew(a: np.ndarray) -> np.ndarray:
+    """sk(a), shape (3, 3), with ``sk(a) b = a x b``."""
+    return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+
+
+def intrinsics_matrix(a_u: float, a_v: float, u0: float, v0: float) -> np.ndarray:
+    """K (3x3), px."""
+    return np.array([[a_u, 0.0, u0], [0.0, a_v, v0], [0.0, 0.0, 1.0]])
+
+
+def projection_matrix(a_u, a_v, u0, v0, Rc, tc, normalize: bool = True) -> np.ndarray:
+    """N = K [Rc^T, -Rc^T tc] (eq. 5), shape (3, 4); divided by n33 when ``normalize``."""
+    Rc = np.asarray(Rc, float)
+    tc = np.asarray(tc, float)
+    N = intrinsics_matrix(a_u, a_v, u0, v0) @ np.hstack([Rc.T, (-Rc.T @ tc)[:, None]])
+    return N / N[2, 2] if normalize else N
+
+
+def theta_from_N(N: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """theta39 (eq. 7 layout plus n33) from N (3, 4) and the feature x (3,) NED, m."""
+    N = np.asarray(N, float)
+    Q = N[:, :3, None] * np.asarray(x, float)[None, None, :]
+    return np.concatenate([Q.ravel(), N.ravel()])
+
+
+def to39(theta: np.ndarray) -> np.ndarray:
+    """Embed a 38-vector (n33 := 1) into theta39; a 39-vector is returned as a copy."""
+    theta = np.asarray(theta, float)
+    if theta.size == 39:
+        return theta.copy()
+    if theta.size != 38:
+        raise ValueError(f"theta must have 38 or 39 entries, got {theta.size}")
+    out = np.empty(39)
+    out[FREE38] = theta
+    out[I_N33] = 1.0
+    return out
+
+
+def reduce(theta39: np.ndarray, n_params: int) -> np.ndarray:
+    """theta39 -> the ``n_params`` (38 | 39) vector (38 requires n33 == 1: divide first)."""
+    theta39 = np.asarray(theta39, float)
+    if n_params == 39:
+        return theta39.copy()
+    return (theta39 / theta39[I_N33])[FREE38]
+
+
+def split(theta39: np.ndarray):
+    """Views (Q (3,3,3) with Q[k,j,l] = n_kj x_l, N (3,4)) of theta39."""
+    return theta39[:27].reshape(3, 3, 3), theta39[27:].reshape(3, 4)
+
+
+def products_body(theta39, R, xi) -> np.ndarray:
+    """P[k, a, b] = n_ka * p_b,b, shape (3, 3, 3): R^T (Q[k,a] - n_ka xi) (linear in theta)."""
+    Q, N = split(theta39)
+    return (Q - N[:, :3, None] * xi[None, None, :]) @ R
+
+
+def depth(theta39, R, xi) -> float:
+    """Depth cz = n3^T [p_b; 1] (eq. 5), m times the scale of theta (exact for true theta)."""
+    P = products_body(theta39, R, xi)
+    return float(P[2, 0, 0] + P[2, 1, 1] + P[2, 2, 2] + theta39[38])
+
+
+# Levi-Civita: _EPS[c, 3 a + b] = eps_abc, so (s @ _EPS).reshape(3, 3)[a, b] = eps_abc s_c = -sk(s)
+_EPS = np.zeros((3, 9))
+for _a, _b, _c in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+    _EPS[_c, 3 * _a + _b] = 1.0
+    _EPS[_c, 3 * _b + _a] = -1.0
+_EPS_T = _EPS.T.copy()
+
+
+def interaction_matrix(theta39, R, xi, y) -> np.ndarray:
+    """Depth-independent interaction matrix A (eq. 6), shape (2, 6), acting on [v_body; w].
+
+    ``y' = A [v_body; w] / cz``.  ``A = [-M, M sk(p_b)]`` with ``M = N[:2, :3] - y n3[:3]^T``; row
+    i of ``M sk(p_b)`` is ``M_i x p_b``, computed from the products P (eq. 7 parameters only):
+    ``(M_i x p)_c = eps_cab Z_i[a, b]`` with ``Z_i = P[i] - y_i P[2]``.
+    """
+    N = theta39[27:].reshape(3, 4)
+    # P[k, a, b] = n_ka p_b = (R^T (Q[k, a] - n_ka xi))_b, as (3, 9)
+    P = (theta39[:27].reshape(9, 3) @ R
+         - np.multiply.outer(N[:, :3].ravel(), R.T @ xi)).reshape(3, 9)
+    A = np.empty((2, 6))
+    A[:, :3] = y[:, None] * N[2, :3] - N[:2, :3]
+    A[:, 3:] = (P[:2] - y[:, None] * P[2]) @ _EPS_T
+    return A
+
+
+def functional_A(Omega: np.ndarray, R, xi, y) -> np.ndarray:
+    """Regressor r (39,) with ``sum(Omega * A(theta)) == r @ theta39`` for every theta39.
+
+    Omega : (2, 6) weights on the entries of A (eq. 6).  Used for Y1, Y2 (eq. 33), for the
+    estimator's ``Y_p^T o`` (eq. 37) and for the gradient of the U2 barrier.  Derivation:
+    ``sum_r [-Omega_r,v . M_r + M_r . (p x s_r)]``, ``M_r = sum_k coef[r, k] n_k``,
+    ``m . (p x s) = sum_ab m_a p_b T[a, b]`` with ``T = -sk(s)``, and
+    ``n_ka p_b = (R^T (Q_ka - n_ka xi))_b``.
+    """
+    coef = np.array([[1.0, 0.0, -y[0]], [0.0, 1.0, -y[1]]])        # M_r = sum_k coef[r,k] n_k
+    cT = coef.T
+    Tk = (cT @ (Omega[:, 3:] @ _EPS)).reshape(9, 3)                 # sum_r coef[r,k] T_r, (k a, b)
+    TR = Tk @ R.T                                                   # (k a, l)
+    out = np.empty(39)
+    out[:27] = TR.ravel()
+    Nb = out[27:].reshape(3, 4)
+    Nb[:, :3] = -(TR @ xi).reshape(3, 3) - cT @ Omega[:, :3]
+    Nb[:, 3] = 0.0
+    return out
+
+
+def Y1_matrix(R, xi, y, g1) -> np.ndarray:
+    """Y1 (3, 39) of eq. 33: ``A1^T g1 = Y1 theta39`` with A1 = [A5, -A4, A3], g1 = K1 Dy."""
+    rows = []
+    for col, sgn in ((4, 1.0), (3, -1.0), (2, 1.0)):
+        Om = np.zeros((2, 6))
+        Om[:, col] = sgn * np.asarray(g1)
+        rows.append(functional_A(Om, R, xi, y))
+    return np.array(rows)
+
+
+def Y2_row(R, xi, y, g2) -> np.ndarray:
+    """Y2 (39,) of eq. 33: ``A2^T g2 = Y2 theta39`` with A2 = A6, g2 = K2 Dy."""
+    Om = np.zeros((2, 6))
+    Om[:, 5] = g2
+    return functional_A(Om, R, xi, y)
+
+
+def W_matrix(R, xi, y) -> np.ndarray:
+    """W(t_j) (2, 39) of eq. 35: ``e_j = cz_hat y_j - P_hat T_h^-1 [x_hat; 1] = W theta39``.
+
+    R, xi, y are the attitude, position and pixel stored at t_j.  Row i is the gradient of
+    ``c^T N [p_b; 1]`` with c = y_i e3 - e_i.
+    """
+    Rt_xi = R.T @ xi
+    W = np.zeros((2, 39))
+    for i in range(2):
+        c = np.array([0.0, 0.0, y[i]])
+        c[i] = -1.0
+        W[i, :27] = (c[:, None, None] * R.T[None]).ravel()
+        Nb = W[i, 27:].reshape(3, 4)
+        Nb[:, :3] = -c[:, None] * Rt_xi[None, :]
+        Nb[:, 3] = c
+    return W
+
+
+def project(N, x, R, xi):
+    """Independent pinhole projection: pixel (2,) and depth cz, from N (3, 4)."""
+    h = N @ np.append(R.T @ (np.asarray(x) - np.asarray(xi)), 1.0)
+    return h[:2] / h[2], float(h[2])

@@ -1,0 +1,152 @@
+"""Configuration dataclasses of the controller library (no logic beyond defaults).
+
+Units: SI (m, s, rad, N, N m), pixels for image quantities.  Defaults are the paper's Sec. IV.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+import math
+
+import numpy as np
+
+VARIANTS = ("paper", "paper-noadapt", "ibvs-calibrated", "robust")
+
+
+def _diag(*v):
+    return field(default_factory=lambda: np.diag(np.array(v, float)))
+
+
+@dataclass
+class VehicleModel:
+    """Plant constants known to the controller (paper eqs. 1-4, Sec. IV).
+
+    m : kg; g : m/s^2; I : (3, 3) kg m^2; P : (3, 3) m (eq. 4, DESIGN.md reading
+    [[l1, 0, -l3], [0, l1, 0], [0, 0, l2]]); c1 : N m / N and c2 : N m (main-rotor reaction
+    torque linearised at hover, ``Q(u) = cQ u^1.5 + DQ``).
+    """
+
+    m: float = 4.5
+    g: float = 9.81
+    I: np.ndarray = _diag(0.17, 0.15, 0.1)
+    l1: float = 0.232
+    l2: float = 0.735
+    l3: float = 0.0567
+    cQ: float = 0.00445
+    DQ: float = 0.63
+    P: np.ndarray | None = None
+    c1: float | None = None
+    c2: float | None = None
+
+    def __post_init__(self):
+        self.I = np.asarray(self.I, float)
+        if self.P is None:
+            self.P = np.array([[self.l1, 0.0, -self.l3], [0.0, self.l1, 0.0], [0.0, 0.0, self.l2]])
+        self.P = np.asarray(self.P, float)
+        mg = self.m * self.g
+        if self.c1 is None:
+            self.c1 = 1.5 * self.cQ * math.sqrt(mg)
+        if self.c2 is None:
+            self.c2 = self.cQ * mg ** 1.5 + self.DQ - self.c1 * mg
+
+
+@dataclass
+class Targets:
+    """Set points: z_bar (m, NED, so -55 is 55 m up), psi_bar (rad), y_d (2,) px."""
+
+    z_bar: float = -55.0
+    psi_bar: float = 0.0
+    y_d: np.ndarray = field(default_factory=lambda: np.array([382.0, 280.0]))
+
+    def __post_init__(self):
+        self.y_d = np.asarray(self.y_d, float)
+
+
+@dataclass
+class Gains:
+    """Gains of eqs. 31, 32, 36, 37 (paper Sec. IV values).
+
+    K1, K2, K5 : (2, 2); k3, k4 scalars; alpha1, beta1 of U1 (eq. 36).
+    K1_rate, K2_rate : (2, 2) image gains of the rate-mode law (image term moved one stage
+    earlier, into Y_d and the desired yaw rate; not in the paper, see backstepping.py).  Measured
+    with an ideal 20 rad/s rate loop, true camera: K1_rate = 2e-6 (= K1) loses the feature within
+    1 s (the A5/A4 columns feed the camera rotation back positively, one integrator closer than
+    in torque mode); 1e-6 converges slowly (1.07 px at 60 s); 3e-7 reaches 23 px.  For rate mode
+    the robust variant is the recommended law.
+    """
+
+    K1: np.ndarray = _diag(2e-6, 2e-6)
+    K2: np.ndarray = _diag(2e-8, 2e-8)
+    k3: float = 10.0
+    k4: float = 2e8
+    K5: np.ndarray = _diag(1.5e-3, 1.5e-3)
+    alpha1: float = 1.0
+    beta1: float = 1e-4
+    K1_rate: np.ndarray = _diag(1e-6, 1e-6)
+    K2_rate: np.ndarray = _diag(1e-8, 1e-8)
+
+
+@dataclass
+class EstimatorOptions:
+    """Resolutions of what eq. 37 leaves open (PAPER-NOTES.md "Gaps").
+
+    n_params : 38 (paper, n33 = 1, affine forms) | 39 (all entries, exactly linear, scale free).
+    lambda_mode : "scalar" (Lambda = lam * I) | "per_parameter" (Lambda^-1 = gamma *
+        diag(theta0^2 + (floor_rel * |theta0|_rms)^2), i.e. relative adaptation rates).
+    u2 : "none" | "det_barrier" (U2 = rho * D0 / det(A_p A_p^T), D0 its value at the first step;
+        rho = 1e-8 gives kappa(0) = k4 |dU2| ~ 1.5 with the paper scenario and k4 = 2e8).
+    image_policy : "first" (the first n_images, one every image_period s from the first call)
+        | "sliding" (the latest n_images, same period).
+    integrator : "implicit" (the stiff e_j term sum W^T K5 W theta integrated implicitly;
+        explicit Euler of the rest) | "euler" (explicit Euler of all of eq. 37).
+    """
+
+    n_params: int = 38
+    lambda_mode: str = "scalar"
+    lam: float = 1e3
+    gamma: float = 1e-2
+    floor_rel: float = 1e-2
+    u2: str = "none"
+    u2_rho: float = 1e-8
+    image_policy: str = "first"
+    n_images: int = 19
+    image_period: float = 0.5
+    integrator: str = "implicit"
+
+
+@dataclass
+class RobustOptions:
+    """Options of the robust variant (controller/robust.py).
+
+    k_img : 1/s image-to-velocity gain; v_max : m/s speed cap of the reference;
+    filter_w : rad/s corner of the third-order reference filter; derotate : use the virtual
+    level camera; adapt : run the eq. 37 estimator (per-parameter Lambda) inside the variant.
+    """
+
+    k_img: float = 0.15
+    v_max: float = 2.0
+    filter_w: float = 1.0
+    derotate: bool = True
+    adapt: bool = False
+
+
+@dataclass
+class ControllerConfig:
+    """Everything `controller.make_controller` needs.
+
+    variant : one of VARIANTS.
+    theta0 : (38,) or (39,) initial estimate theta_hat(0) (the scenario builds it; see
+        scenario_camera.initial_theta).  Ignored by "ibvs-calibrated".
+    true_camera : scenario_camera.Camera, ONLY for "ibvs-calibrated" (make_controller refuses it
+        for every other variant, so no other controller can see the true camera).
+    mode : "torque" (paper: u'' and tau) | "rate" (body-rate set point + thrust for autopilots).
+    """
+
+    variant: str = "paper"
+    theta0: np.ndarray | None = None
+    true_camera: object | None = None
+    vehicle: VehicleModel = field(default_factory=VehicleModel)
+    targets: Targets = field(default_factory=Targets)
+    gains: Gains = field(default_factory=Gains)
+    estimator: EstimatorOptions = field(default_factory=EstimatorOptions)
+    robust: RobustOptions = field(default_factory=RobustOptions)
+    mode: str = "torque"

@@ -1,0 +1,204 @@
+"""Pure conversions between plant/controller data and MAVLink message objects (no I/O).
+
+Everything on the wire is built by pymavlink message classes of the generated helivs dialect
+(:mod:`mavlink_bridge.dialect`); no bytes are assembled here. The field mapping and scalings are
+documented once, in docs/mavlink.md.
+
+Time stamps: a state of simulation time t carries ``time_usec = round(t * 1e6)`` (IMAGE_FEATURES)
+and ``time_boot_ms = round(t * 1e3)`` (ATTITUDE, LOCAL_POSITION_NED). A setpoint echoes the stamp
+of the state it answers: THRUST_TORQUE_SETPOINT.time_usec (us) or SET_ATTITUDE_TARGET.time_boot_ms
+(ms, so rate-mode lockstep needs control periods that are whole milliseconds).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.types import Command, Measurement
+from mavlink_bridge import dialect
+
+mav = dialect.load()
+
+#: SET_ATTITUDE_TARGET.type_mask of a rate + thrust setpoint: attitude ignored, rates and thrust used.
+RATE_TYPE_MASK = mav.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
+#: Most feature points one IMAGE_FEATURES message holds.
+MAX_FEATURES = 8
+STATE_MSG_IDS = (mav.MAVLINK_MSG_ID_ATTITUDE, mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                 mav.MAVLINK_MSG_ID_IMAGE_FEATURES)
+
+
+@dataclass(frozen=True)
+class SetpointLimits:
+    """Declared ranges of accepted setpoints; anything outside is rejected, never clamped.
+
+    Attributes
+    ----------
+    thrust_max_n : float
+        Largest main-rotor thrust, N. Also the scale of SET_ATTITUDE_TARGET.thrust
+        (normalised thrust = u / thrust_max_n, range 0..1).
+    tau_max : tuple of float
+        Largest |tau_i| of eq. 4, N (flapping x thrust for i = 1, 2; tail-rotor thrust for i = 3).
+    rate_max_rad_s : float
+        Largest |body rate setpoint|, rad/s (rate mode).
+    """
+
+    thrust_max_n: float = 100.0
+    tau_max: tuple[float, float, float] = (20.0, 20.0, 20.0)
+    rate_max_rad_s: float = 10.0
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """A validated setpoint, ready for the plant side.
+
+    Attributes
+    ----------
+    stamp_usec : int
+        Stamp of the state it answers, us (ms resolution for SET_ATTITUDE_TARGET).
+    u : float
+        Main-rotor thrust, N.
+    tau : ndarray, shape (3,) or None
+        tau of eq. 4, N (torque mode); None in rate mode.
+    rates : ndarray, shape (3,) or None
+        Body-rate setpoint (p, q, r) FRD, rad/s (rate mode); None in torque mode.
+    """
+
+    stamp_usec: int
+    u: float
+    tau: np.ndarray | None
+    rates: np.ndarray | None
+
+
+def stamp_usec(t: float) -> int:
+    """Simulation time t [s] -> message stamp [us]."""
+    return int(round(t * 1e6))
+
+
+def heartbeat(kind: str, active: bool = True) -> "mav.MAVLink_heartbeat_message":
+    """HEARTBEAT of the plant node (``kind='vehicle'``) or the controller (``'controller'``).
+
+    The vehicle reports MAV_TYPE_HELICOPTER / MAV_AUTOPILOT_GENERIC in guided mode; the controller
+    reports MAV_TYPE_ONBOARD_CONTROLLER / MAV_AUTOPILOT_INVALID (a companion computer).
+    ``active=False`` sends MAV_STATE_POWEROFF: the run is over.
+    """
+    state = mav.MAV_STATE_ACTIVE if active else mav.MAV_STATE_POWEROFF
+    if kind == "vehicle":
+        return mav.MAVLink_heartbeat_message(
+            mav.MAV_TYPE_HELICOPTER, mav.MAV_AUTOPILOT_GENERIC,
+            mav.MAV_MODE_FLAG_GUIDED_ENABLED | mav.MAV_MODE_FLAG_SAFETY_ARMED, 0, state, 3)
+    return mav.MAVLink_heartbeat_message(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID,
+                                         0, 0, state, 3)
+
+
+def state_messages(outputs: dict, t: float) -> list:
+    """Plant outputs at time t -> [ATTITUDE, LOCAL_POSITION_NED, IMAGE_FEATURES].
+
+    Parameters
+    ----------
+    outputs : dict
+        FMU outputs (docs/fmu_variables.md): x, y, z [m] and vx, vy, vz [m/s] NED; phi, theta, psi
+        [rad] ZYX; p, q, r [rad/s] FRD; img_u, img_v [px]; visible (0/1).
+    t : float
+        Simulation time of the outputs, s.
+    """
+    o = outputs
+    ms = int(round(t * 1e3))
+    att = mav.MAVLink_attitude_message(ms, o["phi"], o["theta"], o["psi"], o["p"], o["q"], o["r"])
+    pos = mav.MAVLink_local_position_ned_message(ms, o["x"], o["y"], o["z"], o["vx"], o["vy"], o["vz"])
+    pad = [0.0] * (MAX_FEATURES - 1)
+    feat = mav.MAVLink_image_features_message(
+        stamp_usec(t), [o["img_u"]] + pad, [o["img_v"]] + pad, 0, 1, 1 if o["visible"] > 0.5 else 0)
+    return [att, pos, feat]
+
+
+def measurement(att, pos, feat) -> Measurement:
+    """ATTITUDE + LOCAL_POSITION_NED + IMAGE_FEATURES -> controller Measurement.
+
+    The time is IMAGE_FEATURES.time_usec / 1e6 (us resolution); feature 0 is the tracked point,
+    ``pixel`` is None when its visible bit is clear.
+    """
+    visible = feat.count >= 1 and (feat.visible & 1)
+    return Measurement(
+        t=feat.time_usec / 1e6,
+        pos_ned=np.array((pos.x, pos.y, pos.z)),
+        vel_ned=np.array((pos.vx, pos.vy, pos.vz)),
+        euler=np.array((att.roll, att.pitch, att.yaw)),
+        rates_body=np.array((att.rollspeed, att.pitchspeed, att.yawspeed)),
+        pixel=np.array((feat.u[0], feat.v[0])) if visible else None,
+    )
+
+
+def setpoint_message(cmd: Command, stamp: int, mode: str, limits: SetpointLimits,
+                     target: tuple[int, int]):
+    """Controller Command -> setpoint message answering the state stamped ``stamp`` [us].
+
+    Torque mode: THRUST_TORQUE_SETPOINT(thrust = u [N], tau [N]). Rate mode: SET_ATTITUDE_TARGET
+    with type_mask = 128 (attitude ignored), body rates = cmd.rates_sp [rad/s], thrust = u /
+    limits.thrust_max_n, q = identity (ignored), time_boot_ms = stamp // 1000.
+    """
+    if mode == "torque":
+        return mav.MAVLink_thrust_torque_setpoint_message(stamp, cmd.u, list(map(float, cmd.tau)), *target)
+    if mode == "rate":
+        p, q, r = (float(v) for v in cmd.rates_sp)
+        return mav.MAVLink_set_attitude_target_message(
+            stamp // 1000, *target, RATE_TYPE_MASK, [1.0, 0.0, 0.0, 0.0], p, q, r,
+            cmd.u / limits.thrust_max_n)
+    raise ValueError(f"unknown controller mode {mode!r} (torque|rate)")
+
+
+def diagnostics_message(diag: dict, stamp: int):
+    """Controller ``diagnostics()`` -> IBVS_DIAGNOSTICS (NaN where the controller has none)."""
+    e1 = diag.get("e1")
+    e1 = [float(e1[0]), float(e1[1])] if e1 is not None else [math.nan, math.nan]
+    return mav.MAVLink_ibvs_diagnostics_message(stamp, float(diag.get("theta_hat_norm", math.nan)),
+                                                float(diag.get("e_norm", math.nan)), e1)
+
+
+def diagnostics_from_message(msg) -> dict:
+    """IBVS_DIAGNOSTICS -> the diagnostics dict helivs.results.RunRecorder takes."""
+    return {"theta_hat_norm": msg.theta_hat_norm, "e_norm": msg.e_norm, "e1": tuple(msg.e1)}
+
+
+def decode_setpoint(msg, limits: SetpointLimits, us: tuple[int, int]) -> Setpoint | str:
+    """Validate a received setpoint message.
+
+    Parameters
+    ----------
+    msg : THRUST_TORQUE_SETPOINT or SET_ATTITUDE_TARGET
+    limits : SetpointLimits
+    us : (int, int)
+        Our (system id, component id); the message must target them.
+
+    Returns
+    -------
+    Setpoint or str
+        The setpoint, or the name of the rejection: ``wrong_target``, ``non_finite``,
+        ``thrust_out_of_range``, ``tau_out_of_range``, ``rate_out_of_range``, ``bad_type_mask``,
+        ``not_a_setpoint``. A rejected setpoint is never applied.
+    """
+    mid = msg.get_msgId()
+    if mid not in (mav.MAVLINK_MSG_ID_THRUST_TORQUE_SETPOINT, mav.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET):
+        return "not_a_setpoint"
+    if (msg.target_system, msg.target_component) != us:
+        return "wrong_target"
+    if mid == mav.MAVLINK_MSG_ID_THRUST_TORQUE_SETPOINT:
+        u, tau = float(msg.thrust), np.array(msg.tau, dtype=float)
+        if not (math.isfinite(u) and np.isfinite(tau).all()):
+            return "non_finite"
+        if not 0.0 <= u <= limits.thrust_max_n:
+            return "thrust_out_of_range"
+        if (np.abs(tau) > np.asarray(limits.tau_max)).any():
+            return "tau_out_of_range"
+        return Setpoint(int(msg.time_usec), u, tau, None)
+    rates = np.array((msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate), dtype=float)
+    if msg.type_mask != RATE_TYPE_MASK:
+        return "bad_type_mask"
+    if not (math.isfinite(msg.thrust) and np.isfinite(rates).all()):
+        return "non_finite"
+    if not 0.0 <= msg.thrust <= 1.0:
+        return "thrust_out_of_range"
+    if (np.abs(rates) > limits.rate_max_rad_s).any():
+        return "rate_out_of_range"
+    return Setpoint(int(msg.time_boot_ms) * 1000, float(msg.thrust) * limits.thrust_max_n, None, rates)

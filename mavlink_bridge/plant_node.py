@@ -1,0 +1,396 @@
+"""The plant node (``helivs bridge``): the FMU behind a MAVLink link, as an emulated autopilot.
+
+Each control period k (t_k = k h) the node publishes ATTITUDE, LOCAL_POSITION_NED and
+IMAGE_FEATURES stamped t_k (and a HEARTBEAT once per simulated second), applies a setpoint as a
+zero-order hold over [t_k, t_k + h) and steps the FMU by h.
+
+- Start: the state of t = 0 is repeated every 0.1 s until the controller answers it (at most
+  ``startup_timeout_s``); then the run starts, in either mode.
+- lockstep: the FMU steps only once the setpoint stamped t_k has arrived. None within
+  ``setpoint_timeout_s`` (wall clock) -> failsafe.
+- realtime: step k starts at wall time t0 + t_k; the latest valid setpoint is held; when it is
+  older than ``setpoint_timeout_s`` (simulation time minus its stamp) -> failsafe.
+- Failsafe (:mod:`mavlink_bridge.onboard`): latched, logged with its time and cause; hover-hold
+  with level attitude, then a controlled descent; the run ends ``failsafe.duration_s`` later.
+
+Only setpoints of the configured mode, from the configured controller ids, targeting us, inside
+the declared limits and answering a published state are applied; everything else is counted in
+``summary.json: rejected_messages`` and ``rejections``. Records go through helivs.results.RunRecorder
+(trajectory.csv, summary.json, plots); every frame goes to DIR/link.tlog.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from controller.types import Command
+from mavlink_bridge import codec
+from mavlink_bridge.link import Link
+from mavlink_bridge.onboard import FailsafeConfig, VehicleModel
+
+log = logging.getLogger("helivs.bridge")
+mav = codec.mav
+_SETPOINT_ID = {"torque": mav.MAVLINK_MSG_ID_THRUST_TORQUE_SETPOINT,
+                "rate": mav.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET}
+
+
+@dataclass
+class PlantNodeConfig:
+    """Behaviour of the plant node.
+
+    Attributes
+    ----------
+    mode : str
+        "lockstep" or "realtime".
+    controller_mode : str
+        "torque" (THRUST_TORQUE_SETPOINT) or "rate" (SET_ATTITUDE_TARGET + the onboard rate loop).
+    controller_ids : (int, int)
+        (system, component) id whose setpoints are accepted.
+    setpoint_timeout_s : float or None
+        None: 1.0 s of wall clock in lockstep, 0.1 s of setpoint age in realtime.
+    startup_timeout_s : float
+        Longest wait for the controller's first setpoint, s.
+    rate_time_constant_s : float
+        Time constant of the onboard rate loop (rate mode), s.
+    """
+
+    mode: str = "lockstep"
+    controller_mode: str = "torque"
+    controller_ids: tuple[int, int] = (1, mav.MAV_COMP_ID_ONBOARD_COMPUTER)
+    setpoint_timeout_s: float | None = None
+    startup_timeout_s: float = 60.0
+    rate_time_constant_s: float = 0.05
+    limits: codec.SetpointLimits = field(default_factory=codec.SetpointLimits)
+    failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
+
+    def timeout(self) -> float:
+        if self.setpoint_timeout_s is not None:
+            return self.setpoint_timeout_s
+        return 1.0 if self.mode == "lockstep" else 0.1
+
+
+class ControllerLost(Exception):
+    """The controller never answered the first state."""
+
+
+class PlantNode:
+    """One run of the plant side over ``link`` (see module docstring).
+
+    Parameters
+    ----------
+    link : mavlink_bridge.link.Link
+        Our ids are ``link.cfg.sysid`` / ``compid`` (the vehicle).
+    cfg : PlantNodeConfig
+    """
+
+    def __init__(self, link: Link, cfg: PlantNodeConfig):
+        self.link, self.cfg = link, cfg
+        self.us = (link.cfg.sysid, link.cfg.compid)
+        self.published = -1                 # stamp [us] of the newest published state
+        self.setpoints: dict[int, codec.Setpoint] = {}
+        self.latest: codec.Setpoint | None = None
+        self.diags: dict[int, dict] = {}    # stamp [us] -> diagnostics, the last few
+        self.diag_seen = False
+        self._pending: tuple | None = None   # lockstep row (t, outputs, command, stamp) awaiting diagnostics
+        self._rec = self._progress = None
+        self._every = 1
+        self.sent_at: dict[int, float] = {}
+        self.round_trips: list[float] = []
+        self.stale = 0
+        self.foreign_heartbeats = 0
+        self.h = 0.0                        # control period, s (set by run)
+        self.loop_start: float | None = None   # wall clock when step 0 began, s
+        #: optional () -> bool: False once the controller process/thread has exited (start-up only)
+        self.peer_alive = None
+        #: called after the final HEARTBEAT, before summary.json is written; returns extra entries
+        self.extra_at_end = None
+
+    # --- receiving -----------------------------------------------------------------------
+    def service(self, timeout: float) -> None:
+        """Handle whatever arrives within ``timeout`` s (one chunk at most)."""
+        for m in self.link.poll(timeout):
+            mid, src = m.get_msgId(), (m.get_srcSystem(), m.get_srcComponent())
+            if src != self.cfg.controller_ids:
+                if mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
+                    self.foreign_heartbeats += 1
+                else:
+                    self.link.reject("wrong_source")
+            elif mid in _SETPOINT_ID.values():
+                self._on_setpoint(m, mid)
+            elif mid == mav.MAVLINK_MSG_ID_IBVS_DIAGNOSTICS:
+                self._on_diagnostics(m)
+            elif mid == mav.MAVLINK_MSG_ID_COMMAND_LONG:
+                self._on_command(m)
+
+    def _on_diagnostics(self, m) -> None:
+        self.diag_seen = True
+        diag = codec.diagnostics_from_message(m)
+        if self._pending is not None and self._pending[3] == m.time_usec:
+            self._flush(diag)
+        self.diags[m.time_usec] = diag
+        while len(self.diags) > 8:
+            del self.diags[next(iter(self.diags))]
+
+    def _on_setpoint(self, m, mid: int) -> None:
+        if mid != _SETPOINT_ID[self.cfg.controller_mode]:
+            self.link.reject("wrong_setpoint_type")
+            return
+        sp = codec.decode_setpoint(m, self.cfg.limits, self.us)
+        if isinstance(sp, str):
+            self.link.reject(sp)
+        elif sp.stamp_usec > self.published:
+            self.link.reject("future_stamp")
+        elif self.latest is not None and sp.stamp_usec <= self.latest.stamp_usec:
+            self.stale += 1
+        else:
+            self._flush()                  # a newer setpoint: the previous step's diagnostics are not coming
+            self.latest = sp
+            self.setpoints = {sp.stamp_usec: sp}
+            sent = self.sent_at.pop(sp.stamp_usec, None)
+            if sent is not None:
+                self.round_trips.append(time.perf_counter() - sent)
+
+    def _on_command(self, m) -> None:
+        if (m.target_system, m.target_component) not in ((self.us[0], self.us[1]), (self.us[0], 0)):
+            return
+        result = mav.MAV_RESULT_UNSUPPORTED
+        if m.command == mav.MAV_CMD_SET_MESSAGE_INTERVAL and int(m.param1) in codec.STATE_MSG_IDS:
+            # every state message is published at the control rate; other rates are refused
+            period_us = round(self.h * 1e6)
+            result = (mav.MAV_RESULT_ACCEPTED if int(m.param2) in (0, period_us)
+                      else mav.MAV_RESULT_DENIED)
+        self.link.send(mav.MAVLink_command_ack_message(m.command, result, 0, 0, m.get_srcSystem(),
+                                                       m.get_srcComponent()))
+
+    # --- publishing ----------------------------------------------------------------------
+    def publish(self, outputs: dict, t: float, heartbeat: bool) -> int:
+        """Send the state of time t [s] (one chunk); returns its stamp [us]."""
+        stamp = codec.stamp_usec(t)
+        msgs = codec.state_messages(outputs, t)
+        if heartbeat:
+            msgs.insert(0, codec.heartbeat("vehicle"))
+        self.published = stamp
+        self.sent_at = {stamp: time.perf_counter()}
+        self.link.send(*msgs)
+        return stamp
+
+    def wait_setpoint(self, stamp: int, timeout: float) -> codec.Setpoint | None:
+        """Serve the link until the setpoint answering ``stamp`` [us] arrives, or ``timeout`` s."""
+        deadline = time.perf_counter() + timeout
+        while stamp not in self.setpoints:
+            left = deadline - time.perf_counter()
+            if left <= 0:
+                return None
+            self.service(left)
+        return self.setpoints[stamp]
+
+    def handshake(self, outputs: dict) -> None:
+        """Repeat the t = 0 state until its setpoint arrives (raises ControllerLost)."""
+        deadline = time.perf_counter() + self.cfg.startup_timeout_s
+        while time.perf_counter() < deadline:
+            self.publish(outputs, 0.0, heartbeat=True)
+            if self.wait_setpoint(0, 0.1) is not None:
+                return
+            if self.peer_alive is not None and not self.peer_alive():
+                raise ControllerLost("the controller exited before answering the first state")
+        raise ControllerLost(f"no setpoint from controller {self.cfg.controller_ids} within "
+                             f"{self.cfg.startup_timeout_s:g} s of start")
+
+    # --- the run -------------------------------------------------------------------------
+    def run(self, scenario, out_dir: str | Path, progress=None) -> dict:
+        """Co-simulate ``scenario``; write results to ``out_dir``; return the summary.
+
+        In lockstep the row of step k is written while the controller computes step k + 1 (when
+        its IBVS_DIAGNOSTICS arrives), so recording overlaps the other process.
+        """
+        from fmu_plant import PARAMETER_DEFAULTS, FMUError, Plant, ensure_fmu
+        from helivs.cosim import divergence_reason
+        from helivs.results import RunRecorder
+
+        if getattr(scenario, "input_delay_s", 0.0):
+            raise ValueError("scenario.input_delay_s is implemented by the direct transport only")
+        cfg, h = self.cfg, scenario.period_s
+        self.h, lockstep = h, cfg.mode == "lockstep"
+        n_steps = int(round(scenario.duration_s / h))
+        vehicle = VehicleModel.from_params({**PARAMETER_DEFAULTS, **scenario.plant_params},
+                                           cfg.limits.thrust_max_n)
+        self._rec, self._progress, self._every = RunRecorder(out_dir, scenario.targets), progress, round(1 / h)
+        fs: dict | None = None
+        diverged, reason, lateness = False, "completed", []
+        wall0 = time.perf_counter()
+        try:
+            with Plant(ensure_fmu(), scenario.plant_params) as plant:
+                y = plant.outputs()
+                bad = divergence_reason(y)
+                if bad is None:
+                    self.handshake(y)
+                self.loop_start = time.perf_counter()
+                for k in range(n_steps + 1):
+                    t = k * h
+                    if bad:
+                        self._settle()
+                        self._record(t, y, None, None)
+                        diverged, reason = True, bad
+                        break
+                    if not lockstep:
+                        lateness.append(self._pace(self.loop_start + t))
+                        if fs is None and k > 0:
+                            self.publish(y, t, heartbeat=k % self._every == 0)
+                    sp = None
+                    if fs is None:
+                        sp = self._choose(codec.stamp_usec(t), t)
+                        if sp is None:
+                            self._settle()
+                            fs = self._fire_failsafe(t, y)
+                    if fs is not None and t - fs["t_fire_s"] >= cfg.failsafe.duration_s - 0.5 * h:
+                        self._record(t, y, None, None)
+                        diverged, reason = True, fs["reason"]
+                        break
+                    cmd = self._command(sp, fs, vehicle, y, t)
+                    if lockstep and sp is not None and sp.stamp_usec not in self.diags:
+                        self._pending = (t, y, cmd, sp.stamp_usec)
+                    else:
+                        self._record(t, y, cmd, None if sp is None else self.diags.get(sp.stamp_usec))
+                    if k == n_steps:
+                        break
+                    try:
+                        plant.set_inputs(cmd.u, *(float(v) for v in cmd.tau))
+                        plant.do_step(h)
+                    except FMUError as exc:
+                        diverged, reason = True, f"plant rejected the step: {exc}"
+                        break
+                    y = plant.outputs()
+                    bad = divergence_reason(y)
+                    if lockstep and fs is None and bad is None:
+                        self.publish(y, t + h, heartbeat=(k + 1) % self._every == 0)
+                self._settle()
+        except ControllerLost as exc:
+            diverged, reason = True, str(exc)
+        except BaseException as exc:
+            diverged, reason = True, ("interrupted" if isinstance(exc, KeyboardInterrupt)
+                                      else f"internal error: {exc!r}")
+            raise
+        finally:
+            self._progress = None              # no callback (which may raise) while winding up
+            self._flush()
+            self._say_goodbye()
+            extra = self._extra(scenario, wall0, fs, lateness, h)
+            if self.extra_at_end is not None:
+                extra.update(self.extra_at_end())
+            summary = self._rec.finish(diverged, reason, extra)
+        log.info("run ended: %s", reason)
+        return summary
+
+    def _command(self, sp, fs, vehicle: VehicleModel, y: dict, t: float) -> Command:
+        if fs is not None:
+            u, tau = vehicle.failsafe(self.cfg.failsafe, t - fs["t_fire_s"], fs["psi_hold"], y)
+            return Command(u, tau, np.full(3, np.nan))
+        if sp.tau is not None:
+            return Command(sp.u, sp.tau, np.full(3, np.nan))
+        return Command(sp.u, vehicle.rate_loop(sp.rates, sp.u, y, self.cfg.rate_time_constant_s), sp.rates)
+
+    def _record(self, t: float, y: dict, cmd, diag) -> None:
+        err = self._rec.record(t, y, cmd, diag)
+        if self._progress is not None and round(t / self.h) % self._every == 0:
+            self._progress(t, err)
+
+    def _flush(self, diag: dict | None = None) -> None:
+        """Write the deferred row of the last lockstep step (with its diagnostics, if any)."""
+        if self._pending is not None:
+            t, y, cmd, _ = self._pending
+            self._pending = None
+            self._record(t, y, cmd, diag)
+
+    def _settle(self) -> None:
+        """Give the deferred row's diagnostics up to 1 s to arrive, then write it."""
+        deadline = time.perf_counter() + 1.0
+        while self._pending is not None and self.diag_seen and time.perf_counter() < deadline:
+            self.service(deadline - time.perf_counter())
+        self._flush()
+
+    def _choose(self, stamp: int, t: float) -> codec.Setpoint | None:
+        if self.cfg.mode == "lockstep":
+            return self.wait_setpoint(stamp, self.cfg.timeout())
+        self.service(0.0)
+        sp = self.latest
+        if sp is None or t - sp.stamp_usec / 1e6 > self.cfg.timeout():
+            return None
+        return sp
+
+    def _pace(self, deadline: float) -> float:
+        """Serve the link until wall time ``deadline``; return the lateness, s."""
+        while (left := deadline - time.perf_counter()) > 0:
+            self.service(left)
+        return -left
+
+    def _fire_failsafe(self, t: float, y: dict) -> dict:
+        last = None if self.latest is None else self.latest.stamp_usec / 1e6
+        if self.cfg.mode == "lockstep":
+            cause = f"no setpoint for the state of t = {t:.3f} s within {self.cfg.timeout():g} s (wall clock)"
+        else:
+            cause = f"the setpoint held (of t = {last:.3f} s) older than {self.cfg.timeout():g} s at t = {t:.3f} s"
+        log.warning("FAILSAFE at t = %.3f s: %s; hover-hold %g s then descend %g m/s",
+                    t, cause, self.cfg.failsafe.hold_s, self.cfg.failsafe.descent_rate_mps)
+        reason = (f"controller link lost: {cause}; failsafe (level hover-hold, then descent) flown "
+                  f"for {self.cfg.failsafe.duration_s:g} s")
+        return {"t_fire_s": t, "cause": cause, "reason": reason, "psi_hold": y["psi"],
+                "last_setpoint_t_s": last}
+
+    def _say_goodbye(self) -> None:
+        try:
+            for _ in range(3):
+                self.link.send(codec.heartbeat("vehicle", active=False))
+        except OSError:
+            pass
+
+    def _extra(self, scenario, wall0: float, fs: dict | None, lateness: list, h: float) -> dict:
+        rt = np.asarray(self.round_trips) * 1e6
+        extra = {
+            "transport": "mavlink", "mode": self.cfg.mode, "controller_mode": self.cfg.controller_mode,
+            "wall_time_s": time.perf_counter() - wall0, "scenario": scenario.name,
+            "loop_wall_time_s": None if self.loop_start is None else time.perf_counter() - self.loop_start,
+            "controller_variant": scenario.controller_cfg.variant,
+            "rejected_messages": self.link.rejected, "rejections": dict(self.link.rejections),
+            "frames_sent": self.link.frames_sent, "frames_received": self.link.frames_received,
+            "stale_setpoints": self.stale, "foreign_heartbeats": self.foreign_heartbeats,
+            "round_trip_us": ({"median": float(np.median(rt)), "p99": float(np.percentile(rt, 99)),
+                               "n": int(rt.size)} if rt.size else None),
+            "failsafe": None if fs is None else {k: fs[k] for k in ("t_fire_s", "cause", "last_setpoint_t_s")},
+        }
+        if lateness:
+            late = np.asarray(lateness) * 1e6
+            span_s = (len(late) - 1) * h + (late[-1] - late[0]) / 1e6   # first to last step start
+            extra["realtime"] = {
+                "achieved_rate_hz": (len(late) - 1) / span_s if len(late) > 1 else None,
+                "lateness_us": {"median": float(np.median(late)), "p99": float(np.percentile(late, 99)),
+                                "max": float(late.max())},
+                "overruns": int((late > h * 1e6).sum()),
+            }
+        return extra
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``helivs bridge``: run one co-simulation as the plant side; exit 0 when it completed."""
+    import json
+    from helivs.scenario import load_scenario
+    from mavlink_bridge.options import open_link, plant_parser
+    args = plant_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    scenario = load_scenario(args.scenario, duration_s=args.duration)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = PlantNodeConfig(mode=args.mode, controller_mode=args.controller_mode,
+                          controller_ids=tuple(int(v) for v in args.controller_ids.split(",")),
+                          setpoint_timeout_s=args.setpoint_timeout, startup_timeout_s=args.startup_timeout)
+    with open_link(args, out / "link.tlog") as link:
+        summary = PlantNode(link, cfg).run(scenario, out)
+    print(json.dumps(summary, indent=2))
+    return 1 if summary["diverged"] else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

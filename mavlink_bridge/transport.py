@@ -1,0 +1,214 @@
+"""Byte transports for MAVLink frames: UDP, serial (pyserial; a pty or a real port), in-memory.
+
+A transport moves opaque chunks of bytes; framing, signing and logging live in
+:mod:`mavlink_bridge.link`. ``datagram`` transports (UDP, memory) deliver chunks that each hold
+whole frames, so a parser may drop what is left of a chunk; stream transports (serial) do not.
+
+URLs (pymavlink spelling): ``udpin:HOST:PORT`` listens and answers the last sender,
+``udpout:HOST:PORT`` sends to HOST:PORT, ``serial:DEVICE:BAUD`` (or ``DEVICE:BAUD``) opens a
+serial device. Every transport is a context manager; ``close`` is idempotent.
+"""
+from __future__ import annotations
+
+import os
+import queue
+import select
+import socket
+from typing import Protocol
+
+
+class Transport(Protocol):
+    """What :class:`mavlink_bridge.link.Link` needs from a transport."""
+
+    datagram: bool
+
+    def send(self, data: bytes) -> None: ...
+
+    def recv(self, timeout: float) -> bytes | None: ...
+
+    def close(self) -> None: ...
+
+
+class _Closing:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class UdpTransport(_Closing):
+    """MAVLink over UDP.
+
+    Parameters
+    ----------
+    host, port : str, int
+        Address to bind (``listen=True``; port 0 picks a free port, see :attr:`address`) or peer
+        to send to (``listen=False``).
+    listen : bool
+        udpin (bind, reply to the last sender) or udpout (send to host:port).
+    """
+
+    datagram = True
+    max_datagram = 65535
+
+    def __init__(self, host: str, port: int, listen: bool):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        self.peer: tuple[str, int] | None = None
+        if listen:
+            self.sock.bind((host, port))
+        else:                      # bound by the first sendto; nothing can arrive before it
+            self.peer = (socket.gethostbyname(host), port)
+        self.listen = listen
+        self.send_errors = 0
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """The bound (host, port)."""
+        return self.sock.getsockname()
+
+    def send(self, data: bytes) -> None:
+        """Send one datagram; dropped while a listening socket has not heard a peer yet."""
+        if self.peer is None:
+            return
+        try:
+            self.sock.sendto(data, self.peer)
+        except OSError:            # peer gone (ICMP unreachable) or buffer full: the link counts it
+            self.send_errors += 1
+
+    def recv(self, timeout: float) -> bytes | None:
+        """One datagram, or None after ``timeout`` s."""
+        if not select.select([self.sock], [], [], max(timeout, 0.0))[0]:
+            return None
+        try:
+            data, addr = self.sock.recvfrom(self.max_datagram)
+        except OSError:
+            return None
+        if self.listen:
+            self.peer = addr
+        return data
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class FdTransport(_Closing):
+    """A byte stream on a file descriptor (the master side of a pty). Owns and closes ``fd``."""
+
+    datagram = False
+
+    def __init__(self, fd: int):
+        self.fd = fd
+        os.set_blocking(fd, False)
+        self.send_errors = 0
+
+    def send(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            try:
+                view = view[os.write(self.fd, view):]
+            except BlockingIOError:
+                select.select([], [self.fd], [], 1.0)
+            except OSError:
+                self.send_errors += 1
+                return
+
+    def recv(self, timeout: float) -> bytes | None:
+        if self.fd < 0 or not select.select([self.fd], [], [], max(timeout, 0.0))[0]:
+            return None
+        try:
+            return os.read(self.fd, 65536) or None
+        except (BlockingIOError, OSError):
+            return None
+
+    def close(self) -> None:
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
+
+
+class SerialTransport(_Closing):
+    """A serial device through pyserial (a real port or a pty slave such as /dev/pts/3).
+
+    Parameters
+    ----------
+    device : str
+    baud : int
+        Bit rate, bit/s (a pty ignores it).
+    """
+
+    datagram = False
+
+    def __init__(self, device: str, baud: int):
+        try:
+            import serial
+        except ImportError as exc:
+            raise RuntimeError("the serial transport needs pyserial (pip install pyserial)") from exc
+        self.port = serial.Serial(device, baud, timeout=0, write_timeout=1.0, exclusive=True)
+        self.send_errors = 0
+
+    def send(self, data: bytes) -> None:
+        try:
+            self.port.write(data)
+        except Exception:  # noqa: BLE001 - pyserial raises SerialException/SerialTimeoutException/OSError
+            self.send_errors += 1
+
+    def recv(self, timeout: float) -> bytes | None:
+        if not select.select([self.port.fileno()], [], [], max(timeout, 0.0))[0]:
+            return None
+        try:
+            return self.port.read(self.port.in_waiting or 1) or None
+        except Exception:  # noqa: BLE001 - device vanished: nothing to read
+            return None
+
+    def close(self) -> None:
+        self.port.close()
+
+
+class MemoryTransport(_Closing):
+    """One end of an in-process pipe pair (tests; the ``memory`` transport). Thread-safe."""
+
+    datagram = True
+
+    def __init__(self, rx: queue.SimpleQueue, tx: queue.SimpleQueue):
+        self._rx, self._tx = rx, tx
+        self.closed = False
+        self.send_errors = 0
+
+    @classmethod
+    def pair(cls) -> tuple["MemoryTransport", "MemoryTransport"]:
+        """Two connected endpoints."""
+        a, b = queue.SimpleQueue(), queue.SimpleQueue()
+        return cls(a, b), cls(b, a)
+
+    def send(self, data: bytes) -> None:
+        if not self.closed:
+            self._tx.put(bytes(data))
+
+    def recv(self, timeout: float) -> bytes | None:
+        try:
+            return self._rx.get(timeout=max(timeout, 0.0)) if timeout > 0 else self._rx.get_nowait()
+        except queue.Empty:
+            return None
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def open_transport(url: str) -> Transport:
+    """Open a transport from a URL (see module docstring)."""
+    scheme, _, rest = url.partition(":")
+    if scheme in ("udpin", "udp", "udpout"):
+        host, _, port = rest.rpartition(":")
+        if not host or not port.isdigit():
+            raise ValueError(f"bad UDP URL {url!r}: want udpin:HOST:PORT or udpout:HOST:PORT")
+        return UdpTransport(host, int(port), listen=scheme != "udpout")
+    if scheme == "serial":
+        url = rest
+    device, _, baud = url.rpartition(":")
+    if device.startswith("/dev/") or device.upper().startswith("COM"):
+        if not baud.isdigit():
+            raise ValueError(f"bad serial URL {url!r}: want serial:DEVICE:BAUD")
+        return SerialTransport(device, int(baud))
+    raise ValueError(f"unknown transport URL {url!r} (udpin:, udpout:, serial:DEVICE:BAUD)")

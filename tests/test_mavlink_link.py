@@ -1,0 +1,137 @@
+"""Link layer: bad input of every kind is dropped and counted, never raised; signing; streams."""
+from __future__ import annotations
+
+import os
+import random
+import time
+import tty
+
+import pytest
+
+from mavlink_bridge import codec
+from mavlink_bridge.link import Link, LinkConfig, load_key
+from mavlink_bridge.transport import FdTransport, MemoryTransport, SerialTransport
+
+mav = codec.mav
+KEY = bytes(range(32))
+OTHER_KEY = bytes(range(1, 33))
+OUTPUTS = dict(x=13.0, y=-55.0, z=-55.0, vx=0.0, vy=0.0, vz=0.0, phi=0.0, theta=0.0, psi=0.0,
+               p=0.0, q=0.0, r=0.0, img_u=300.0, img_v=200.0, visible=1.0)
+
+
+def frames(link, *msgs) -> list[bytes]:
+    """The frames ``link`` would send for ``msgs`` (encoded by pymavlink, not sent)."""
+    for m in msgs:
+        link.mav.send(m)
+    out, link._out.frames = link._out.frames, []
+    return out
+
+
+def endpoints(key_rx=None, key_tx=None, tlog=None):
+    a, b = MemoryTransport.pair()
+    return Link(a, LinkConfig(1, 1, key_rx, tlog=tlog)), Link(b, LinkConfig(1, 191, key_tx)), b
+
+
+def test_random_and_truncated_bytes_are_counted_and_the_next_frame_still_parses():
+    rx, tx, raw = endpoints()
+    rng = random.Random(1)
+    hb = frames(tx, codec.heartbeat("controller"))[0]
+    for _ in range(300):
+        raw.send(bytes(rng.randrange(256) for _ in range(rng.randrange(1, 300))))
+        assert all(m.get_type() != "BAD_DATA" for m in rx.poll(0.0))
+    raw.send(hb[:-5])                                  # a frame cut short
+    assert rx.poll(0.0) == []
+    raw.send(hb)
+    assert [m.get_type() for m in rx.poll(0.0)] == ["HEARTBEAT"]
+    assert rx.rejections["truncated"] >= 1
+    assert rx.rejected >= 300 and set(rx.rejections) <= {"garbage", "truncated", "bad_crc", "malformed",
+                                                          "unknown_id"}
+
+
+def test_bad_crc_and_unknown_ids_are_rejected():
+    rx, tx, raw = endpoints()
+    hb = bytearray(frames(tx, codec.heartbeat("controller"))[0])
+    hb[-1] ^= 0xFF
+    raw.send(bytes(hb))
+    from pymavlink.dialects.v20 import ardupilotmega as apm
+    other = apm.MAVLink(None, 1, 191)
+    raw.send(apm.MAVLink_ahrs_message(0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7).pack(other))   # id 163
+    assert rx.poll(0.0) == [] and rx.poll(0.0) == []
+    assert rx.rejections == {"bad_crc": 1, "unknown_id": 1}
+
+
+def test_signing_accepts_signed_and_rejects_unsigned_wrong_key_and_replays():
+    rx, tx, raw = endpoints(KEY, KEY)
+    good = frames(tx, codec.heartbeat("controller"))[0]
+    raw.send(good)
+    assert len(rx.poll(0.0)) == 1
+    raw.send(good)                                     # replay: same timestamp
+    assert rx.poll(0.0) == []
+    _, plain, _ = endpoints()
+    raw.send(frames(plain, codec.heartbeat("controller"))[0])
+    _, wrong, _ = endpoints(None, OTHER_KEY)
+    raw.send(frames(wrong, codec.heartbeat("controller"))[0])
+    assert rx.poll(0.0) == [] and rx.poll(0.0) == []
+    assert rx.rejections == {"bad_signature": 2, "unsigned": 1}
+
+
+def test_forged_future_timestamp_does_not_lock_out_the_real_peer():
+    rx, tx, raw = endpoints(KEY, KEY)
+    _, forger, _ = endpoints(None, OTHER_KEY)
+    forger.mav.signing.timestamp = tx.mav.signing.timestamp + 10 ** 9
+    raw.send(frames(forger, codec.heartbeat("controller"))[0])   # same ids and link id, wrong key
+    raw.send(frames(tx, codec.heartbeat("controller"))[0])
+    assert rx.poll(0.0) == []
+    assert [m.get_type() for m in rx.poll(0.0)] == ["HEARTBEAT"]
+    assert rx.rejections == {"bad_signature": 1}
+
+
+def test_flood_of_1e5_frames_is_counted_without_hanging(tmp_path):
+    rx, tx, raw = endpoints(KEY, None, tlog=tmp_path / "flood.tlog")
+    frame = frames(tx, codec.heartbeat("controller"))[0]        # unsigned while signing is on
+    chunk = frame * 100
+    t0 = time.perf_counter()
+    for _ in range(1000):
+        raw.send(chunk)
+    accepted = 0
+    while (got := rx.poll(0.0)) or not raw._tx.empty():
+        accepted += len(got)
+    elapsed = time.perf_counter() - t0
+    assert accepted == 0 and rx.rejections == {"unsigned": 100_000}
+    assert rx.frames_received == 100_000
+    assert elapsed < 60.0
+    rx.close()
+    assert (tmp_path / "flood.tlog").stat().st_size == 100_000 * (8 + len(frame))
+
+
+def test_stream_transport_reassembles_frames_split_anywhere():
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    sender = SerialTransport(os.ttyname(slave), 921600)
+    os.close(slave)
+    rx = Link(FdTransport(master), LinkConfig(1, 1))
+    tx = Link(MemoryTransport.pair()[0], LinkConfig(1, 191))
+    data = b"".join(b"".join(frames(tx, *codec.state_messages(OUTPUTS, 0.5 * i))) for i in range(50))
+    rng = random.Random(2)
+    i = 0
+    with sender, rx:
+        while i < len(data):
+            n = rng.randrange(1, 40)
+            sender.send(data[i:i + n])
+            i += n
+        got, deadline = [], time.monotonic() + 10
+        while len(got) < 150 and time.monotonic() < deadline:
+            got += rx.poll(0.2)
+    assert len(got) == 150 and rx.rejected == 0
+    assert [m.time_usec for m in got[2::3]] == [500_000 * i for i in range(50)]
+
+
+def test_signing_key_from_file_and_env(tmp_path, monkeypatch):
+    (tmp_path / "raw").write_bytes(KEY)
+    (tmp_path / "hex").write_text(KEY.hex() + "\n")
+    monkeypatch.setenv("MY_KEY", KEY.hex())
+    assert load_key(tmp_path / "raw") == load_key(tmp_path / "hex") == load_key(env="MY_KEY") == KEY
+    assert load_key() is None
+    (tmp_path / "short").write_bytes(b"x" * 31)
+    with pytest.raises(ValueError):
+        load_key(tmp_path / "short")
