@@ -8,7 +8,8 @@ Resolutions (PAPER-NOTES.md "Gaps", EstimatorOptions):
 * All regressors are exactly linear in theta39 (camera_model).  With 38 parameters (n33 = 1)
   ``e_j = W_j[:, free] theta38 + W_j[:, n33]`` (affine offset, exact); the sum over images is
   kept as ``sum_j W_j^T K5 e_j = H39 theta39`` with ``H39 = sum_j W_j^T K5 W_j`` (39x39, updated
-  once per stored image) restricted to the free rows: the offsets are exact by construction.
+  once per stored image, "stacked once per stored image") and the update runs on theta39 with
+  Lambda^-1 = 0 on n33 (PaperController._set_Linv): the offsets are exact by construction.
 * The e_j term is stiff (|Lambda^-1 H| reaches 1e4-1e5 1/s with lambda = 1e3); it is integrated
   implicitly (backward Euler, a 38x38 matrix inverse cached per (dt, image set)); the rest of
   eq. 37 explicitly.  ``integrator="euler"`` integrates everything explicitly (as printed).

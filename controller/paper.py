@@ -153,13 +153,13 @@ class PaperController:
         dy = y - self.cfg.targets.y_d                                 # eq. 30
         G = (self._KK @ dy).reshape(4, 2)                             # K1, K2, K1r, K2r times Dy
         g1, g2 = G[0], G[1]
-        AG = (A.T @ G.T).tolist()                                     # A^T g, (6, 4)
-        a1, a2, a1r, a2r = AG[4], AG[3], AG[2], AG[5]                 # rows: A5, A4, A3, A6
+        AG = (A.T @ G.T).tolist()               # AG[c][i] = A(:, c+1) . G[i], (6, 4)
+        c3, c4, c5, c6 = AG[2], AG[3], AG[4], AG[5]
         sec = math.cos(euler[0]) / math.cos(euler[1])
-        img3 = _mv(Rl, (a1[0], -a2[0], a1r[0]))                       # R A1^T K1 Dy (eq. 33)
-        img_yaw = sec * a2r[1]                                        # cos sec A2^T K2 Dy
-        img3r = _mv(Rl, (a1[2], -a2[2], a1r[2]))                      # rate-mode image term
-        img_yawr = sec * a2r[3]
+        img3 = _mv(Rl, (c5[0], -c4[0], c3[0]))  # R A1^T K1 Dy, A1 = [A5, -A4, A3] (eq. 33)
+        img_yaw = sec * c6[1]                   # cos(phi) sec(theta) A2^T K2 Dy, A2 = A6
+        img3r = _mv(Rl, (c5[2], -c4[2], c3[2]))  # rate-mode image terms (K1_rate, K2_rate)
+        img_yawr = sec * c6[3]
         if self.adapt:
             kappa, U1, dU1, U2, dU2 = self._kappa(R, xi, y)
         else:

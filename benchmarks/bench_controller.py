@@ -1,0 +1,95 @@
+"""Controller step cost: median / p99 (microseconds) per variant, in the paper's 60 s closed loop.
+
+    python benchmarks/bench_controller.py [--variants paper,robust] [--duration 60] [--json]
+
+Each variant flies the paper scenario (Sec. IV, 2 ms control period, ZOH) around the plant FMU
+(fmu_plant.Plant, built on first use into build/); only ``controller.step`` is timed
+(time.perf_counter = wall clock, and time.thread_time = CPU time of this thread, which excludes
+preemption by other processes on a shared machine), and the loop's real-time factor too.
+Target (issue 3): p99 < 200 us on the 2-core machine (10 % of the period).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from controller import ControllerConfig, make_controller
+from controller import scenario_camera as sc
+from controller.types import Measurement
+
+
+def _meas(o, t):
+    return Measurement(t=t, pos_ned=np.array((o["x"], o["y"], o["z"])),
+                       vel_ned=np.array((o["vx"], o["vy"], o["vz"])),
+                       euler=np.array((o["phi"], o["theta"], o["psi"])),
+                       rates_body=np.array((o["p"], o["q"], o["r"])),
+                       pixel=np.array((o["img_u"], o["img_v"])) if o["visible"] > 0.5 else None)
+
+
+def bench(variant: str, duration: float = 60.0, h: float = 0.002, fmu: str | None = None,
+          estimate: str = "uniform_low") -> dict:
+    """Fly ``variant`` for ``duration`` s; returns step-cost statistics (us) and the RTF."""
+    import fmu_plant
+    fmu = fmu or str(fmu_plant.ensure_fmu(Path(__file__).resolve().parent.parent / "build"))
+    cam = sc.paper_camera()
+    cfg = ControllerConfig(variant=variant, theta0=sc.initial_theta(cam, estimate),
+                           true_camera=cam if variant == "ibvs-calibrated" else None)
+    ctrl = make_controller(cfg)
+    n = int(round(duration / h))
+    cost = np.empty(n)
+    cpu = np.empty(n)
+    t_wall = time.perf_counter()
+    k_done = n
+    with fmu_plant.Plant(fmu) as p:
+        for k in range(n):
+            m = _meas(p.outputs(), k * h)
+            if m.pixel is None:
+                k_done = k
+                break
+            c0 = time.thread_time()
+            t0 = time.perf_counter()
+            c = ctrl.step(k * h, m)
+            cost[k] = time.perf_counter() - t0
+            cpu[k] = time.thread_time() - c0
+            if not (math.isfinite(c.u) and np.all(np.isfinite(c.tau))):
+                k_done = k + 1
+                break
+            p.set_inputs(c.u, *c.tau)
+            p.do_step(h)
+    wall = time.perf_counter() - t_wall
+    us = cost[:k_done] * 1e6
+    cus = cpu[:k_done] * 1e6
+    return dict(variant=variant, steps=int(k_done), median_us=float(np.median(us)),
+                p99_us=float(np.percentile(us, 99)), p999_us=float(np.percentile(us, 99.9)),
+                max_us=float(us.max()), cpu_median_us=float(np.median(cus)),
+                cpu_p99_us=float(np.percentile(cus, 99)), sim_time_s=k_done * h,
+                wall_time_s=wall, real_time_factor=k_done * h / wall,
+                load_avg_1min=os.getloadavg()[0])
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--variants", default="paper,paper-noadapt,ibvs-calibrated,robust")
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args(argv)
+    rows = [bench(v, a.duration) for v in a.variants.split(",")]
+    if a.json:
+        print(json.dumps(rows, indent=2))
+    else:
+        print(f"{'variant':16s} {'steps':>6s} {'wall med':>9s} {'wall p99':>9s} {'cpu med':>8s} "
+              f"{'cpu p99':>8s} {'RTF':>6s} {'load':>5s}   (us per step)")
+        for r in rows:
+            print(f"{r['variant']:16s} {r['steps']:6d} {r['median_us']:9.1f} {r['p99_us']:9.1f} "
+                  f"{r['cpu_median_us']:8.1f} {r['cpu_p99_us']:8.1f} {r['real_time_factor']:6.1f} "
+                  f"{r['load_avg_1min']:5.2f}")
+
+
+if __name__ == "__main__":
+    main()
