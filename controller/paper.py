@@ -10,7 +10,10 @@ Discretisation: ``step(t, meas)`` is called once per control period; the control
 its states over the measured interval t - t_prev with the derivatives computed at the previous
 call (u, u' exactly for a constant u'': u += u' dt + u'' dt^2 / 2, u' += u'' dt; theta-hat by
 estimator.py's scheme).  The first call initialises u = m g (hover), u' = 0.  The outputs are
-held by the caller (ZOH).  If the feature is not visible (pixel None) the last pixel is held.
+held by the caller (ZOH).  Feature lost (``meas.pixel is None``): the image term is switched off
+(Delta y := 0, no image is stored, theta-hat is not driven by it) so the chain holds height, yaw
+and zero horizontal velocity instead of chasing a stale pixel; it resumes from the next
+measured pixel.
 """
 from __future__ import annotations
 
@@ -71,7 +74,7 @@ class PaperController:
         self.du = 0.0
         self.ddu = 0.0
         self._thdot = None                     # explicit part of Lambda theta' (39,)
-        self._y_last = None
+        self.feature_lost = False
         self._D0 = None
         self._cache_key = None
         self.store.reset()
@@ -119,9 +122,8 @@ class PaperController:
             if dt > 0.0:
                 self._integrate(dt)
         self.t_prev = t
-        if meas.pixel is not None:
-            self._y_last = np.asarray(meas.pixel, float)
-        y = self._y_last if self._y_last is not None else self.cfg.targets.y_d
+        self.feature_lost = meas.pixel is None
+        y = self.cfg.targets.y_d if self.feature_lost else np.asarray(meas.pixel, float)
         euler = np.asarray(meas.euler, float)
         Rl = euler_to_R_list(*euler.tolist())
         return (np.asarray(meas.pos_ned, float), np.asarray(meas.vel_ned, float), euler,

@@ -132,6 +132,8 @@ class RobustController(PaperController):
         if self.adapt and meas.pixel is not None and self.store.maybe_store(t, R, xi, y):
             self._cache_key = None
         r, yv = self._reference(Rl, xi, y, float(euler[2]))
+        if self.feature_lost:                                 # hold: zero velocity reference
+            r = (0.0, 0.0, 0.0)
         wf = self.cfg.robust.filter_w
         w3, w2 = wf ** 3, 3.0 * wf * wf
         f0, f1, f2 = self.f
