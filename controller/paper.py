@@ -197,6 +197,15 @@ class PaperController:
         return rhs
 
     # ------------------------------------------------------------------ diagnostics
+    def trace(self) -> tuple[float, float, float, float]:
+        """The per-step logged subset of :meth:`diagnostics`, cheap enough for every step.
+
+        Returns (theta_hat_norm, e_norm px m, e1_u, e1_v); e1 is NaN before the first stored image.
+        """
+        th = self.theta[self._free]
+        e1 = self.store.Ws[0] @ self.theta if self.store.Ws else (math.nan, math.nan)
+        return (math.sqrt(float(th @ th)), self.store.e_norm(self.theta), float(e1[0]), float(e1[1]))
+
     def diagnostics(self) -> dict:
         """State for logging.
 

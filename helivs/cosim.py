@@ -109,7 +109,7 @@ def run_direct(scenario, out_dir: str | Path, progress=None) -> dict:
                         pending.extend([cmd] * delay_steps)
                     pending.append(cmd)
                     applied = pending.popleft()
-                err = rec.record(t, y, applied, ctrl.diagnostics() if cmd is not None else None)
+                err = rec.record(t, y, applied, ctrl.trace() if cmd is not None else None)
                 if progress is not None and k % every == 0:
                     progress(t, err)
                 if bad:

@@ -36,14 +36,19 @@ class Targets:
     y_d: tuple[float, float]
 
 
-def _fmt(v: float) -> str:
-    return repr(float(v))
+#: One CSV row: %r of a float is its shortest exact decimal form (round-trips bit for bit).
+_ROW_FORMAT = ",".join(["%r"] * len(COLUMNS)) + "\n"
 
 
-def diag_row(diag: dict | None) -> tuple[float, float, float, float]:
-    """Map a controller ``diagnostics()`` dict onto ``DIAG_COLUMNS`` (NaN where absent)."""
+def diag_row(diag: dict | tuple | None) -> tuple[float, float, float, float]:
+    """Map controller diagnostics onto ``DIAG_COLUMNS`` (NaN where absent).
+
+    ``diag`` is a ``diagnostics()`` dict, or already the 4-tuple of a controller's ``trace()``.
+    """
     if not diag:
         return (math.nan,) * 4
+    if isinstance(diag, tuple):
+        return diag
     e1 = diag.get("e1")
     e1u, e1v = (float(e1[0]), float(e1[1])) if e1 is not None else (math.nan, math.nan)
     return (float(diag.get("theta_hat_norm", math.nan)), float(diag.get("e_norm", math.nan)), e1u, e1v)
@@ -73,7 +78,7 @@ class RunRecorder:
         self._ever_below = False
         self._max_dz = 0.0
 
-    def record(self, t: float, outputs: dict, command: Command | None, diag: dict | None) -> float:
+    def record(self, t: float, outputs: dict, command: Command | None, diag: dict | tuple | None) -> float:
         """Append one row; returns the image error |y - y_d| in px (NaN if not visible)."""
         visible = outputs["visible"] > 0.5
         err = (math.hypot(outputs["img_u"] - self.targets.y_d[0], outputs["img_v"] - self.targets.y_d[1])
@@ -82,10 +87,10 @@ class RunRecorder:
             inputs = (math.nan,) * 4
         else:
             inputs = (command.u, command.tau[0], command.tau[1], command.tau[2])
-        row = ((t,) + tuple(float(outputs[c]) for c in STATE_COLUMNS) + tuple(float(v) for v in inputs)
-               + (err,) + diag_row(diag))
+        row = ((float(t),) + tuple([float(outputs[c]) for c in STATE_COLUMNS])
+               + tuple([float(v) for v in inputs]) + (err,) + tuple(map(float, diag_row(diag))))
         self._rows.append(row)
-        self._csv.write(",".join(map(_fmt, row)) + "\n")
+        self._csv.write(_ROW_FORMAT % row)
         if not err < 1.0:          # NaN (not visible) counts as not converged
             self._last_above_1px = t
         self._max_dz = max(self._max_dz, abs(outputs["z"] - self.targets.z_bar))
