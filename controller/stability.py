@@ -22,8 +22,9 @@ What it computes (docs/stability.md has the method, the choices and the numbers)
    the others closed (gain/phase/delay margins and SISO disk margins), the multivariable
    return difference min sigma(I + L) and a D-scaled (mu upper bound) multiloop disk margin.
 6. The delay margin (:func:`delay_margin`): continuous eigen-loci of L(jw) (uniform delay in all
-   four input channels), confirmed with Pade approximants, and the exact margin of the sampled
-   loop (ZOH plant with a fractional input delay, any tau >= 0).
+   four input channels), confirmed with Pade approximants; for the sampled loop the eigen-loci
+   of L(exp(jwh)), confirmed by the exact delayed loop at the bracketing whole periods
+   (:func:`plant_discrete_delayed` also models fractional delays).
 7. The gain margin of the image gain K1 (:func:`k1_gain_margin`): the factor by which K1 may grow
    (and shrink) before an eigenvalue crosses the stability boundary.
 8. Plots (:func:`write_plots`) and nonlinear cross-checks in the FMU co-simulation
@@ -843,7 +844,7 @@ def loop_channel(plant, ctrl, i: int):
     Ak, Bk, Ck, Dk = ctrl.A, ctrl.B, ctrl.C, ctrl.D
     So = np.eye(4)
     So[i, i] = 0.0
-    n, nk = A.shape[0], Ak.shape[0]
+    nk = Ak.shape[0]
     Acl = np.block([[A + B @ So @ Dk @ C, B @ So @ Ck], [Bk @ C, Ak]])
     Bcl = np.concatenate([B[:, i], np.zeros(nk)])[:, None]
     Ccl = -np.concatenate([Dk[i] @ C, Ck[i]])[None, :]
@@ -939,7 +940,7 @@ def _refine(fun, a, b, guess):
 def _disk_gain(alpha: float):
     """Gain interval guaranteed by a balanced (skew 0) disk margin alpha."""
     if alpha >= 2.0:
-        return ((2 - alpha) / (2 + alpha) if alpha < 2 else 0.0, math.inf)
+        return (0.0, math.inf)
     return ((2 - alpha) / (2 + alpha), (2 + alpha) / (2 - alpha))
 
 
@@ -1365,6 +1366,8 @@ class StabilityReport:
         ZOH at the scenario period.
     controller : ControllerLinearisation
         ``.continuous`` and ``.discrete`` StateSpace.
+    controller_k1_zero : ControllerLinearisation
+        The same with K1 = 0 (the K1 margin and locus use A(k) = A(0) + k (A(1) - A(0))).
     closed_loop, closed_loop_sampled : control.StateSpace
         From :func:`closed_loop`; inputs are disturbances at the plant input.
     loop, loop_sampled : control.StateSpace
@@ -1383,6 +1386,8 @@ class StabilityReport:
         The PAPER-NOTES configurations and what the linear analysis says about each.
     periods : list of dict
         :func:`period_sweep` (effect of the control period).
+    timings_s : dict
+        Wall time of each part of the analysis, s.
     cross_check : dict
         Filled by :func:`nonlinear_cross_check` (empty until then).
     """
@@ -1726,8 +1731,12 @@ def nonlinear_cross_check(report: StabilityReport, duration_s: float = 30.0,
         run = nonlinear_run(report, duration_s, k1_scale=f * km, out_dir=sub(f"k1_x{f:g}"))
         c = convergence(run)
         pred = "converges" if f < 1 else "diverges"
-        out["k1"].append(dict(factor=f, k1_scale=f * km, predicted=pred, nonlinear=c,
-                              agrees=c["verdict"] == pred))
+        lin = linearize_controller(report.scenario, report.equilibrium, report.estimate,
+                                   k1_scale=f * km)
+        mo = modes(closed_loop(report.plant_sampled, lin.discrete))[0]
+        out["k1"].append(dict(factor=f, k1_scale=f * km, predicted=pred,
+                              predicted_mode=_jsonable(dict(s=mo["s"], verdict=verdict(mo))),
+                              nonlinear=c, agrees=c["verdict"] == pred))
     out["all_agree"] = all(e["agrees"] for k in ("decay", "delay", "k1") for e in out[k])
     out["wall_time_s"] = time.perf_counter() - t0
     report.cross_check = out
