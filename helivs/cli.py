@@ -26,6 +26,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     out = Path(args.out or f"runs/{scenario.name}")
     progress = None if args.quiet else _progress
     if args.transport == "direct":
+        if args.controller_mode == "rate":
+            print("helivs run: rate mode needs the plant node's body-rate loop (an autopilot's job); "
+                  "use a MAVLink transport (udp, serial, memory)", file=sys.stderr)
+            return 2
         from helivs.cosim import run_direct
         summary = run_direct(scenario, out, progress=progress)
     else:
@@ -44,6 +48,7 @@ FORWARDED = {
     "bridge": ("mavlink_bridge.plant_node", "the plant node: drives the FMU over MAVLink"),
     "controller": ("mavlink_bridge.controller_node", "the controller process (MAVLink)"),
     "stability": ("controller.stability", "linearised stability checks (python-control)"),
+    "campaign": ("campaign.cli", "Monte-Carlo robustness campaigns on Dask"),
     "sitl": ("mavlink_bridge.sitl.runner", "fly the controller through ArduPilot/PX4 SITL with the FMU as physics"),
 }
 

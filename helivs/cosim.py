@@ -11,6 +11,7 @@ plant holds the first command (as a link that is late, not one that sends zeros)
 from __future__ import annotations
 
 import collections
+import dataclasses
 import math
 import time
 from pathlib import Path
@@ -56,6 +57,28 @@ def divergence_reason(outputs: dict) -> str | None:
     return None
 
 
+class PixelNoise:
+    """Zero-mean Gaussian pixel noise on the measured feature (the camera's), seeded.
+
+    Parameters
+    ----------
+    sigma : float
+        Standard deviation per pixel coordinate, px (0 = no noise: the measurement is untouched).
+    seed : int
+        Seed of ``numpy.random.default_rng``; the same seed gives the same noise sequence.
+    """
+
+    def __init__(self, sigma: float, seed: int = 0):
+        self.sigma = float(sigma)
+        self._rng = np.random.default_rng(seed)
+
+    def apply(self, meas: Measurement) -> Measurement:
+        """The measurement with noise added to its pixel (unchanged if not visible or sigma = 0)."""
+        if self.sigma == 0.0 or meas.pixel is None:
+            return meas
+        return dataclasses.replace(meas, pixel=meas.pixel + self._rng.normal(0.0, self.sigma, 2))
+
+
 def command_problem(cmd: Command) -> str | None:
     """Return why a command must not be applied (non-finite values), or None."""
     values = (cmd.u, *cmd.tau)
@@ -64,7 +87,8 @@ def command_problem(cmd: Command) -> str | None:
     return None
 
 
-def run_direct(scenario, out_dir: str | Path, progress=None) -> dict:
+def run_direct(scenario, out_dir: str | Path, progress=None, *, fmu_path: str | Path | None = None,
+               plots: bool = True, trajectory: bool = True) -> dict:
     """Run ``scenario`` with the direct transport; write results to ``out_dir``.
 
     Parameters
@@ -73,6 +97,10 @@ def run_direct(scenario, out_dir: str | Path, progress=None) -> dict:
     out_dir : path
     progress : callable(t, image_error_px) or None
         Called about once per simulated second.
+    fmu_path : path, optional
+        The FMU to run (default: ``fmu_plant.ensure_fmu()``, built if missing or stale).
+    plots, trajectory : bool
+        Write the PNG figures / trajectory.csv (summary.json is always written).
 
     Returns
     -------
@@ -83,10 +111,11 @@ def run_direct(scenario, out_dir: str | Path, progress=None) -> dict:
     from fmu_plant import FMUError, Plant, ensure_fmu
     from helivs.results import RunRecorder
 
-    fmu = ensure_fmu()
+    fmu = Path(fmu_path) if fmu_path is not None else ensure_fmu()
     h = scenario.period_s
     n_steps = int(round(scenario.duration_s / h))
-    rec = RunRecorder(out_dir, scenario.targets)
+    rec = RunRecorder(out_dir, scenario.targets, trajectory=trajectory)
+    noise = PixelNoise(scenario.pixel_noise_px, scenario.pixel_noise_seed)
     ctrl = make_controller(scenario.controller_cfg)
     diverged, reason = False, "completed"
     wall0 = time.perf_counter()
@@ -102,7 +131,7 @@ def run_direct(scenario, out_dir: str | Path, progress=None) -> dict:
                 bad = divergence_reason(y)
                 cmd = applied = None
                 if bad is None:
-                    cmd = ctrl.step(t, measurement_from_outputs(y, t))
+                    cmd = ctrl.step(t, noise.apply(measurement_from_outputs(y, t)))
                     bad = command_problem(cmd)
                 if bad is None:
                     if not pending:
@@ -127,9 +156,9 @@ def run_direct(scenario, out_dir: str | Path, progress=None) -> dict:
         diverged, reason, failure = True, f"internal error: {exc!r}", exc
     finally:
         rec.close()
-    extra = {"transport": "direct", "input_delay_s": delay_steps * h, "wall_time_s": time.perf_counter() - wall0,
+    extra = {"transport": "direct", "input_delay_s": delay_steps * h, "pixel_noise_px": noise.sigma, "wall_time_s": time.perf_counter() - wall0,
              "scenario": scenario.name, "controller_variant": scenario.controller_cfg.variant}
-    summary = rec.finish(diverged, reason, extra)
+    summary = rec.finish(diverged, reason, extra, plots=plots)
     if failure is not None:
         raise failure
     return summary

@@ -64,15 +64,19 @@ class RunRecorder:
         :meth:`finish`.
     targets : Targets
         What the run is scored against.
+    trajectory : bool
+        False: keep the rows in memory only (no trajectory.csv), e.g. for campaigns.
     """
 
-    def __init__(self, out_dir: str | Path, targets: Targets):
+    def __init__(self, out_dir: str | Path, targets: Targets, trajectory: bool = True):
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.targets = targets
-        self._csv = open(self.out_dir / "trajectory.csv", "w", encoding="ascii", newline="\n",
-                         buffering=1)
-        self._csv.write(",".join(COLUMNS) + "\n")
+        self._csv = None
+        if trajectory:
+            self._csv = open(self.out_dir / "trajectory.csv", "w", encoding="ascii", newline="\n",
+                             buffering=1)
+            self._csv.write(",".join(COLUMNS) + "\n")
         self._rows: list[tuple[float, ...]] = []
         self._last_above_1px: float | None = None
         self._ever_below = False
@@ -90,7 +94,8 @@ class RunRecorder:
         row = ((float(t),) + tuple([float(outputs[c]) for c in STATE_COLUMNS])
                + tuple([float(v) for v in inputs]) + (err,) + tuple(map(float, diag_row(diag))))
         self._rows.append(row)
-        self._csv.write(_ROW_FORMAT % row)
+        if self._csv is not None:
+            self._csv.write(_ROW_FORMAT % row)
         if not err < 1.0:          # NaN (not visible) counts as not converged
             self._last_above_1px = t
         self._max_dz = max(self._max_dz, abs(outputs["z"] - self.targets.z_bar))
@@ -98,7 +103,7 @@ class RunRecorder:
 
     def close(self) -> None:
         """Flush and close the CSV (idempotent)."""
-        if not self._csv.closed:
+        if self._csv is not None and not self._csv.closed:
             self._csv.flush()
             os.fsync(self._csv.fileno())
             self._csv.close()

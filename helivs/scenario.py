@@ -41,7 +41,8 @@ class Scenario:
     controller_cfg : controller.ControllerConfig; targets : helivs.results.Targets;
     period_s : control period, s; duration_s : simulated time, s; camera : the true camera;
     input_delay_s : pure delay added between controller and plant inputs, s (rounded to whole
-    control periods; 0 = none), for delay-margin checks.
+    control periods; 0 = none), for delay-margin checks; pixel_noise_px, pixel_noise_seed :
+    Gaussian noise on the measured pixel (std, px; direct transport), 0 = none.
     """
 
     name: str
@@ -53,6 +54,8 @@ class Scenario:
     camera: Camera
     source: str = ""
     input_delay_s: float = 0.0
+    pixel_noise_px: float = 0.0
+    pixel_noise_seed: int = 0
 
 
 def resolve_path(spec: str | Path) -> Path:
@@ -126,17 +129,19 @@ def build_scenario(doc: dict, source: str = "") -> Scenario:
     period = float(run.get("period_s", 0.002))
     duration = float(run.get("duration_s", 60.0))
     delay = float(run.get("input_delay_s", 0.0))
-    if not (period > 0 and math.isfinite(period) and duration >= 0 and math.isfinite(duration)
-            and delay >= 0 and math.isfinite(delay)):
-        raise ScenarioError(f"[run]: need period_s > 0, duration_s >= 0 and input_delay_s >= 0, "
-                            f"got {period}, {duration}, {delay}")
-    unknown = set(run) - {"period_s", "duration_s", "input_delay_s"}
+    noise = float(run.get("pixel_noise_px", 0.0))
+    if not all(math.isfinite(v) for v in (period, duration, delay, noise)) or not (
+            period > 0 and duration >= 0 and delay >= 0 and noise >= 0):
+        raise ScenarioError(f"[run]: need period_s > 0 and duration_s, input_delay_s, pixel_noise_px >= 0, "
+                            f"got {period}, {duration}, {delay}, {noise}")
+    unknown = set(run) - {"period_s", "duration_s", "input_delay_s", "pixel_noise_px", "pixel_noise_seed"}
     if unknown:
         raise ScenarioError(f"[run]: unknown field(s) {sorted(unknown)}")
     return Scenario(name=str(doc.get("name", "scenario")), plant_params=plant, controller_cfg=cfg,
                     targets=results.Targets(targets.z_bar, targets.psi_bar, tuple(targets.y_d)),
                     period_s=period, duration_s=duration, camera=camera, source=source,
-                    input_delay_s=delay)
+                    input_delay_s=delay, pixel_noise_px=noise,
+                    pixel_noise_seed=int(run.get("pixel_noise_seed", 0)))
 
 
 def load_scenario(spec: str | Path | None = None, duration_s: float | None = None,

@@ -1,0 +1,57 @@
+"""helivs.cosim.run_direct: options used by the analysis and campaigns (delay, noise, outputs)."""
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from helivs.cosim import run_direct
+from helivs.scenario import load_scenario
+
+
+def rows(path):
+    return list(csv.DictReader(open(path)))
+
+
+def test_rerun_is_bit_identical(tmp_path):
+    s = load_scenario("paper", duration_s=0.5)
+    run_direct(s, tmp_path / "a", plots=False)
+    run_direct(s, tmp_path / "b", plots=False)
+    assert (tmp_path / "a" / "trajectory.csv").read_bytes() == (tmp_path / "b" / "trajectory.csv").read_bytes()
+
+
+def test_input_delay_shifts_the_applied_commands_by_whole_periods(tmp_path):
+    plain = load_scenario("paper", duration_s=0.2)
+    delayed = load_scenario("paper", duration_s=0.2, overrides={"run": {"input_delay_s": 0.01}})
+    run_direct(plain, tmp_path / "p", plots=False)
+    s = run_direct(delayed, tmp_path / "d", plots=False)
+    assert s["input_delay_s"] == pytest.approx(0.01)
+    p, d = rows(tmp_path / "p" / "trajectory.csv"), rows(tmp_path / "d" / "trajectory.csv")
+    # the first command is held for the 5 delay periods, then the plant gets k-5's command; both
+    # runs see the same plant until the delayed inputs differ, so compare the first 6 rows
+    assert [r["tau_y"] for r in d[:6]] == [p[0]["tau_y"]] * 6
+    assert d[5]["u"] == p[0]["u"]
+
+
+def test_pixel_noise_is_seeded_and_changes_only_the_measurement(tmp_path):
+    def run(name, seed, sigma=0.5):
+        s = load_scenario("paper", duration_s=0.2,
+                          overrides={"run": {"pixel_noise_px": sigma, "pixel_noise_seed": seed}})
+        run_direct(s, tmp_path / name, plots=False)
+        return (tmp_path / name / "trajectory.csv").read_bytes()
+    assert run("a", 1) == run("b", 1)
+    assert run("c", 2) != run("a", 1)
+    # noise enters the controller, not the plant's own pixel output at t = 0
+    assert rows(tmp_path / "a" / "trajectory.csv")[0]["img_u"] == rows(tmp_path / "c" / "trajectory.csv")[0]["img_u"]
+    assert run("z", 1, sigma=0.0) != run("a", 1)
+
+
+def test_no_trajectory_no_plots_still_writes_the_summary(tmp_path):
+    s = run_direct(load_scenario("paper", duration_s=0.1), tmp_path, plots=False, trajectory=False)
+    assert not (tmp_path / "trajectory.csv").exists() and not list(tmp_path.glob("*.png"))
+    assert json.loads((tmp_path / "summary.json").read_text())["steps"] == s["steps"] == 50
+
+
+def test_fmu_path_is_used(tmp_path):
+    with pytest.raises(Exception):
+        run_direct(load_scenario("paper", duration_s=0.1), tmp_path, fmu_path=tmp_path / "missing.fmu")
