@@ -1,4 +1,4 @@
-"""Linearised stability analysis (controller/stability.py): equilibrium, plant and controller
+"""Linearised stability analysis (controller/stability/): equilibrium, plant and controller
 linearisations, closed loop, margins, delay and K1 margins, PAPER-NOTES configurations, CLI.
 
 Tolerances are stated next to each assertion; every test compares two independent routes

@@ -1,4 +1,4 @@
-"""The linear predictions of controller/stability.py against the nonlinear FMU co-simulation
+"""The linear predictions of controller/stability/ against the nonlinear FMU co-simulation
 (helivs.cosim.run_direct), from the hover equilibrium plus a small perturbation (~8.6 px).
 
 * the slowest mode decays at the predicted rate: tolerance 5 % of the rate + 0.002 1/s, its
