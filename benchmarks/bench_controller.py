@@ -21,15 +21,7 @@ import numpy as np
 
 from controller import ControllerConfig, make_controller
 from controller import scenario_camera as sc
-from controller.types import Measurement
-
-
-def _meas(o, t):
-    return Measurement(t=t, pos_ned=np.array((o["x"], o["y"], o["z"])),
-                       vel_ned=np.array((o["vx"], o["vy"], o["vz"])),
-                       euler=np.array((o["phi"], o["theta"], o["psi"])),
-                       rates_body=np.array((o["p"], o["q"], o["r"])),
-                       pixel=np.array((o["img_u"], o["img_v"])) if o["visible"] > 0.5 else None)
+from helivs.cosim import measurement_from_outputs
 
 
 def bench(variant: str, duration: float = 60.0, h: float = 0.002, fmu: str | None = None,
@@ -48,7 +40,7 @@ def bench(variant: str, duration: float = 60.0, h: float = 0.002, fmu: str | Non
     k_done = n
     with fmu_plant.Plant(fmu) as p:
         for k in range(n):
-            m = _meas(p.outputs(), k * h)
+            m = measurement_from_outputs(p.outputs(), k * h)
             if m.pixel is None:
                 k_done = k
                 break

@@ -15,7 +15,7 @@ from controller import ControllerConfig, make_controller
 from controller import camera_model as cm
 from controller import scenario_camera as sc
 from controller.backstepping import euler_to_R
-from controller.types import Measurement
+from helivs.cosim import measurement_from_outputs
 
 fmu_plant = pytest.importorskip("fmu_plant")
 CAM = sc.paper_camera()
@@ -24,14 +24,6 @@ CAM = sc.paper_camera()
 @pytest.fixture(scope="module")
 def fmu(tmp_path_factory):
     return str(fmu_plant.ensure_fmu(tmp_path_factory.mktemp("fmu_ctrl")))
-
-
-def _meas(o, t):
-    return Measurement(t=t, pos_ned=np.array((o["x"], o["y"], o["z"])),
-                       vel_ned=np.array((o["vx"], o["vy"], o["vz"])),
-                       euler=np.array((o["phi"], o["theta"], o["psi"])),
-                       rates_body=np.array((o["p"], o["q"], o["r"])),
-                       pixel=np.array((o["img_u"], o["img_v"])) if o["visible"] > 0.5 else None)
 
 
 def fly(fmu, cfg, T=60.0, h=0.002, rate_loop=None):
@@ -49,7 +41,7 @@ def fly(fmu, cfg, T=60.0, h=0.002, rate_loop=None):
     with fmu_plant.Plant(fmu) as p:
         for k in range(n + 1):
             o = p.outputs()
-            m = _meas(o, k * h)
+            m = measurement_from_outputs(o, k * h)
             if m.pixel is None or abs(o["phi"]) > 1.0 or abs(o["theta"]) > 1.0:
                 diverged = True
                 break
