@@ -48,6 +48,7 @@ FORWARDED = {
     "bridge": ("mavlink_bridge.plant_node", "the plant node: drives the FMU over MAVLink"),
     "controller": ("mavlink_bridge.controller_node", "the controller process (MAVLink)"),
     "stability": ("controller.stability", "linearised stability checks (python-control)"),
+    "hil": ("mavlink_bridge.hil", "hardware-in-the-loop rehearsal: real time, real links, faults"),
     "campaign": ("campaign.cli", "Monte-Carlo robustness campaigns on Dask"),
     "sitl": ("mavlink_bridge.sitl.runner", "fly the controller through ArduPilot/PX4 SITL with the FMU as physics"),
 }

@@ -7,11 +7,27 @@ heard, MAV_CMD_SET_MESSAGE_INTERVAL (COMMAND_LONG, re-sent each second until ack
 works against an autopilot that streams those messages.
 
 Clock: the message stamps. When an ATTITUDE, a LOCAL_POSITION_NED and an IMAGE_FEATURES have all
-arrived since the last step, the controller steps at t = IMAGE_FEATURES.time_usec / 1e6 and sends
-the setpoint, then (a chunk of its own, so the plant need not wait for it) IBVS_DIAGNOSTICS, both
-echoing that stamp. A state
-whose stamp is not newer than the last step's (the plant repeating t = 0 at start) gets the last
-setpoint again and does not step the controller, so runs are reproducible.
+arrived since the last step (a complete state), the controller steps at t =
+IMAGE_FEATURES.time_usec / 1e6 and sends the setpoint, then (a chunk of its own, so the plant
+need not wait for it) IBVS_DIAGNOSTICS, both echoing that stamp. A state whose stamp is not newer than the last step's (the plant repeating t = 0 at start) gets the last
+setpoint again and does not step the controller, so runs are reproducible. Everything already
+waiting on the link is read before stepping, and only the newest complete state is stepped on: a
+controller that fell behind (a CPU stall in real time) answers the present, not a backlog
+(``states_skipped`` counts the others; in lockstep there is never more than one).
+
+Feature lost from view: when IMAGE_FEATURES clears the visible bit the controller gets
+``Measurement.pixel = None`` (the controller library then holds position and yaw without the
+image term) and the node logs ``feature_lost`` / ``feature_regained`` with the state's time.
+
+Gaps (``max_gap_s``): after a stamp gap longer than this (a link outage), the controller's clock
+advances by ``max_gap_s`` only, so its internal integrators (the dynamic extension u, u' and
+theta-hat) do not extrapolate across the outage; the setpoint still echoes the real stamp.
+Logged as ``gap_clamped``. None (the default) = off; a run without gaps is unaffected either way.
+
+Timing and statistics (``stats_path``): the compute time of each step (complete state in ->
+setpoint handed to the transport) and of ``controller.step`` alone are kept; a JSON snapshot
+(percentiles, link counts, events) is written atomically every 0.5 s and at exit, so a
+killed controller leaves its statistics up to the last half second.
 
 Exit status: 0 when the vehicle announces the end of the run (HEARTBEAT with MAV_STATE_POWEROFF);
 3 when the vehicle goes silent (``--silence-timeout``) or is never heard (``--startup-timeout``);
@@ -20,17 +36,21 @@ Exit status: 0 when the vehicle announces the end of the run (HEARTBEAT with MAV
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from mavlink_bridge import codec
 
 log = logging.getLogger("helivs.controller")
 mav = codec.mav
 EXIT_DONE, EXIT_SILENT, EXIT_BAD_COMMAND = 0, 3, 4
+_MAX_BATCH = 64          # chunks read without waiting before the controller steps
 _STATE = {mav.MAVLINK_MSG_ID_ATTITUDE: "att", mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "pos",
           mav.MAVLINK_MSG_ID_IMAGE_FEATURES: "feat"}
 
@@ -51,6 +71,10 @@ class ControllerNodeConfig:
         Exit non-zero after this long without hearing the vehicle (after / before first contact), s.
     diagnostics : bool
         Send IBVS_DIAGNOSTICS diagnostics with each setpoint.
+    max_gap_s : float or None
+        Longest stamp gap the controller integrates over, s (module docstring); None = off.
+    stats_path : path or None
+        Where the JSON statistics snapshot goes (module docstring).
     """
 
     mode: str = "torque"
@@ -60,6 +84,8 @@ class ControllerNodeConfig:
     startup_timeout_s: float = 60.0
     diagnostics: bool = True
     limits: codec.SetpointLimits = field(default_factory=codec.SetpointLimits)
+    max_gap_s: float | None = None
+    stats_path: Path | None = None
 
 
 class ControllerNode:
@@ -75,11 +101,21 @@ class ControllerNode:
     def __init__(self, link, controller, cfg: ControllerNodeConfig):
         self.link, self.ctrl, self.cfg = link, controller, cfg
         self.fresh: dict[str, object] = {}
+        self.ready: dict | None = None       # the newest complete state, stepped on after the batch
+        self.states_skipped = 0              # complete states superseded before they were stepped on
         self.last_stamp = -1
         self.last_reply: tuple = ()
         self.steps = 0
         self.pending_intervals: dict[int, int] = {}      # message id -> requests sent
         self.message = ""
+        self.compute_s: list[float] = []     # per step: complete state -> setpoint sent, s
+        self.step_s: list[float] = []        # per step: controller.step alone, s
+        self.events: list[dict] = []
+        self.clock_offset = 0.0              # s the controller's clock lags the stamps (max_gap_s)
+        self.feature_visible: bool | None = None
+        self.status: int | None = None
+        self._next_stats = 0.0
+        self._wall0 = time.time()
 
     def run(self) -> int:
         """Run the loop; returns the exit status (see module docstring), sets :attr:`message`."""
@@ -97,7 +133,16 @@ class ControllerNode:
             limit = self.cfg.silence_timeout_s if heard is not None else self.cfg.startup_timeout_s
             if now - (heard if heard is not None else start) > limit:
                 return self._exit(EXIT_SILENT, self._silence_text(heard is not None, limit))
-            for m in self.link.poll(min(next_hb - now, 0.05)):
+            if self.cfg.stats_path is not None and now >= self._next_stats:
+                self.write_stats()
+                self._next_stats = now + 0.5
+            batch = self.link.poll(min(next_hb - now, 0.05))
+            for _ in range(_MAX_BATCH):                  # and whatever else is already waiting
+                more = self.link.poll(0.0) if batch else None
+                if not more:
+                    break
+                batch.extend(more)
+            for m in batch:
                 if m.get_srcSystem() != self.cfg.target[0]:
                     self.link.reject("wrong_source")
                     continue
@@ -108,13 +153,19 @@ class ControllerNode:
                 status = self._handle(m)
                 if status is not None:
                     return status
+            if self.ready is not None:
+                status = self._step()
+                if status is not None:
+                    return status
 
     def _handle(self, m) -> int | None:
         mid = m.get_msgId()
         if mid in _STATE:
             self.fresh[_STATE[mid]] = m
-            if len(self.fresh) == 3:
-                return self._step()
+            if len(self.fresh) == 3:              # a complete state; a newer one replaces it
+                if self.ready is not None:
+                    self.states_skipped += 1
+                self.ready, self.fresh = self.fresh, {}
         elif mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
             if m.get_srcComponent() == self.cfg.target[1] and m.system_status == mav.MAV_STATE_POWEROFF:
                 return self._exit(EXIT_DONE, f"vehicle ended the run after {self.steps} steps")
@@ -125,26 +176,82 @@ class ControllerNode:
         return None
 
     def _step(self) -> int | None:
-        att, pos, feat = self.fresh["att"], self.fresh["pos"], self.fresh["feat"]
-        self.fresh = {}
+        att, pos, feat = self.ready["att"], self.ready["pos"], self.ready["feat"]
+        self.ready = None
         stamp = int(feat.time_usec)
         if stamp <= self.last_stamp:
             if stamp == self.last_stamp and self.last_reply:
                 self.link.send(*self.last_reply)
             return None
+        t0 = time.perf_counter()
         meas = codec.measurement(att, pos, feat)
-        cmd = self.ctrl.step(meas.t, meas)
+        self._watch(meas)
+        t_ctrl = meas.t
+        if self.cfg.max_gap_s is not None and self.last_stamp >= 0:
+            gap = (stamp - self.last_stamp) / 1e6
+            if gap > self.cfg.max_gap_s:
+                self.clock_offset += gap - self.cfg.max_gap_s
+                self._event(meas.t, "gap_clamped", gap_s=round(gap, 6),
+                            detail=f"{gap:.3f} s without a state; integrating {self.cfg.max_gap_s:g} s")
+        if self.clock_offset:
+            t_ctrl = meas.t - self.clock_offset
+            meas = dataclasses.replace(meas, t=t_ctrl)
+        cmd = self.ctrl.step(t_ctrl, meas)
+        t1 = time.perf_counter()
         if not all(math.isfinite(v) for v in (cmd.u, *cmd.tau, *cmd.rates_sp)):
             return self._exit(EXIT_BAD_COMMAND, f"controller produced a non-finite command at t = "
                                                 f"{meas.t:.3f} s; nothing sent")
         reply = [codec.setpoint_message(cmd, stamp, self.cfg.mode, self.cfg.limits, self.cfg.target)]
         self.link.send(*reply)             # first, so that the plant steps while we do the rest
+        self.compute_s.append(time.perf_counter() - t0)
+        self.step_s.append(t1 - t0)
         if self.cfg.diagnostics:
             reply.append(codec.diagnostics_message(self.ctrl.diagnostics(), stamp))
             self.link.send(reply[-1])
         self.last_stamp, self.last_reply = stamp, tuple(reply)
         self.steps += 1
         return None
+
+    def _watch(self, meas) -> None:
+        """Log the feature leaving / re-entering the view (pixel None = not visible)."""
+        visible = meas.pixel is not None
+        if visible != self.feature_visible:
+            if self.feature_visible is not None or not visible:
+                self._event(meas.t, "feature_regained" if visible else "feature_lost",
+                            detail="image term back on" if visible else
+                            "feature not visible: pixel None to the controller (hold, do not chase)")
+            self.feature_visible = visible
+
+    def _event(self, t: float, name: str, **info) -> None:
+        self.events.append({"t_s": round(t, 6), "event": name, **info})
+        log.warning("t = %.3f s: %s %s", t, name, info.get("detail", ""))
+
+    def stats(self) -> dict:
+        """Timing, link and event statistics so far (JSON-ready)."""
+        import numpy as np
+
+        def pct(xs):
+            if not xs:
+                return None
+            a = np.asarray(xs) * 1e6
+            return {"n": int(a.size), "p50": float(np.median(a)), "p99": float(np.percentile(a, 99)),
+                    "max": float(a.max()), "mean": float(a.mean()),
+                    "over_period": int((a > self.cfg.period_s * 1e6).sum())}
+        return {"pid": os.getpid(), "started_unix_s": self._wall0, "steps": self.steps,
+                "last_stamp_s": self.last_stamp / 1e6 if self.last_stamp >= 0 else None,
+                "period_s": self.cfg.period_s, "compute_us": pct(self.compute_s),
+                "step_us": pct(self.step_s), "frames_sent": self.link.frames_sent,
+                "frames_received": self.link.frames_received, "rejected": self.link.rejected,
+                "rejections": dict(self.link.rejections), "events": list(self.events),
+                "clock_offset_s": self.clock_offset, "states_skipped": self.states_skipped,
+                "exit_status": self.status, "message": self.message}
+
+    def write_stats(self) -> None:
+        """Write :meth:`stats` to ``cfg.stats_path`` (atomic rename)."""
+        path = Path(self.cfg.stats_path)
+        tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(self.stats(), indent=1, default=float))
+        tmp.replace(path)
 
     def _request_intervals(self) -> None:
         interval = round(self.cfg.period_s * 1e6)
@@ -165,8 +272,10 @@ class ControllerNode:
         return f"no vehicle heard: nothing from {who} within {limit:g} s of start"
 
     def _exit(self, status: int, message: str) -> int:
-        self.message = message
+        self.message, self.status = message, status
         (log.info if status == EXIT_DONE else log.error)("%s", message)
+        if self.cfg.stats_path is not None:
+            self.write_stats()
         return status
 
 
@@ -189,7 +298,8 @@ def main(argv: list[str] | None = None) -> int:
     ctrl = make_controller(dataclasses.replace(ctrl_cfg, mode=args.mode))
     cfg = ControllerNodeConfig(mode=args.mode, target=tuple(int(v) for v in args.target.split(",")),
                                period_s=period_s, silence_timeout_s=args.silence_timeout,
-                               startup_timeout_s=args.startup_timeout, diagnostics=not args.no_diagnostics)
+                               startup_timeout_s=args.startup_timeout, diagnostics=not args.no_diagnostics,
+                               max_gap_s=args.max_gap, stats_path=Path(args.stats) if args.stats else None)
     with open_link(args, Path(args.tlog) if args.tlog else None) as link:
         node = ControllerNode(link, ctrl, cfg)
         status = node.run()

@@ -41,10 +41,10 @@ class _ControllerProcess:
     """The controller subprocess: start, wait with grace, terminate its process group."""
 
     def __init__(self, url: str, scenario, controller_mode: str, key: bytes | None, log_path: Path,
-                 factory: str):
+                 factory: str, extra_args: tuple[str, ...] = (), append_log: bool = False):
         cmd = [sys.executable, "-m", "mavlink_bridge.controller_node", "--connect", url,
                "--mode", controller_mode, "--target", "%d,%d" % VEHICLE_IDS, "--config-stdin",
-               "--factory", factory]
+               "--factory", factory, *extra_args]
         env = dict(os.environ)
         if key is not None:
             env[KEY_ENV] = key.hex()
@@ -52,7 +52,7 @@ class _ControllerProcess:
         root = str(Path(__file__).resolve().parents[1])
         env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
         self.log_path = log_path
-        self._log = open(log_path, "wb")
+        self._log = open(log_path, "ab" if append_log else "wb")
         self.result: dict | None = None
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=self._log, stderr=subprocess.STDOUT,
                                      env=env, start_new_session=True)

@@ -74,6 +74,12 @@ def controller_parser() -> argparse.ArgumentParser:
                    help="exit with status 3 if the vehicle is not heard within S s (default: %(default)s)")
     p.add_argument("--no-diagnostics", action="store_true", help="do not send IBVS_DIAGNOSTICS diagnostics")
     p.add_argument("--tlog", metavar="PATH", help="also log this end's frames to PATH")
+    p.add_argument("--stats", metavar="PATH",
+                   help="write timing (compute time per step), link counts and events as JSON to PATH, "
+                        "every 0.5 s and at exit")
+    p.add_argument("--max-gap", type=float, metavar="S",
+                   help="after a gap of more than S s between states (an outage), advance the "
+                        "controller's clock by S only (default: off)")
     p.add_argument("--factory", default="controller:make_controller", metavar="MODULE:FUNC",
                    help="the controller library: FUNC(ControllerConfig) -> object with step(t, meas) "
                         "and diagnostics() (default: %(default)s)")

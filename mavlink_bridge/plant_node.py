@@ -10,8 +10,17 @@ zero-order hold over [t_k, t_k + h) and steps the FMU by h.
   ``setpoint_timeout_s`` (wall clock) -> failsafe.
 - realtime: step k starts at wall time t0 + t_k; the latest valid setpoint is held; when it is
   older than ``setpoint_timeout_s`` (simulation time minus its stamp) -> failsafe.
-- Failsafe (:mod:`mavlink_bridge.onboard`): latched, logged with its time and cause; hover-hold
-  with level attitude, then a controlled descent; the run ends ``failsafe.duration_s`` later.
+- Failsafe (:mod:`mavlink_bridge.onboard`): logged with its time and cause; hover-hold with level
+  attitude, then a controlled descent; the run ends ``failsafe.duration_s`` after it fired. By
+  default it is latched. With ``recover=True`` (real time, used by ``helivs hil``) the node keeps
+  publishing the state during the failsafe, and when ``recover_setpoints`` new, fresh setpoints
+  arrive while it is still in the hover-hold phase, control goes back to the controller, blended
+  linearly from the hover-hold command to the setpoints over ``resume_blend_s`` ("resume without a
+  jump", docs/hil.md); once the descent has begun the failsafe is latched.
+- ``speed`` (real time): step k starts at wall time t0 + t_k / speed (speed factor K). A late step
+  is caught up by running the next ones back to back, unless ``slip_after_s`` is set: a step later
+  than that moves the whole schedule by its lateness (the simulated world pauses instead of
+  fast-forwarding; counted in ``summary.json: realtime.slips``).
 
 Only setpoints of the configured mode, from the configured controller ids, targeting us, inside
 the declared limits and answering a published state are applied; everything else is counted in
@@ -66,6 +75,17 @@ class PlantNodeConfig:
     rate_time_constant_s: float = 0.05
     limits: codec.SetpointLimits = field(default_factory=codec.SetpointLimits)
     failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
+    #: real time: simulation seconds per wall-clock second (speed factor K)
+    speed: float = 1.0
+    #: real time: hand control back when the link returns during the hover-hold phase
+    recover: bool = False
+    #: new fresh setpoints (consecutive steps) needed to end a failsafe (``recover``)
+    recover_setpoints: int = 5
+    #: blend from the hover-hold command to the setpoints over this long after recovery, s
+    resume_blend_s: float = 0.2
+    #: real time: a step later than this (simulation s) shifts the schedule instead of being
+    #: caught up by running steps back to back (None: always catch up)
+    slip_after_s: float | None = None
 
     def timeout(self) -> float:
         if self.setpoint_timeout_s is not None:
@@ -108,6 +128,21 @@ class PlantNode:
         self.peer_alive = None
         #: called after the final HEARTBEAT, before summary.json is written; returns extra entries
         self.extra_at_end = None
+        #: optional (t [s]) -> bool: publish the feature as not visible (a scripted occlusion)
+        self.occluded = None
+        #: optional (wall clock of step 0 [s]) -> None, called once when the loop starts
+        self.on_loop_start = None
+        #: what happened, in order: {"t_s", "event", ...} (failsafe fired / recovered / descent)
+        self.events: list[dict] = []
+        self.episodes: list[dict] = []      # every failsafe episode (fs dicts)
+        self._blend: tuple | None = None    # (t_start, psi_hold) while blending back after recovery
+        self._fresh = 0                     # consecutive new fresh setpoints during a failsafe
+        self._fresh_stamp = -1
+        self.ages: list[float] = []         # real time: age of the applied setpoint per step, s
+        #: simulation time of the step being executed, s (None before the loop starts)
+        self.t_now: float | None = None
+        self.step_starts: list[float] = []  # real time: wall clock of each step's start, s
+        self.slips: list[tuple[float, float]] = []   # (t [s], wall-clock slip [s]) (slip_after_s)
 
     # --- receiving -----------------------------------------------------------------------
     def service(self, timeout: float) -> None:
@@ -170,6 +205,8 @@ class PlantNode:
     def publish(self, outputs: dict, t: float, heartbeat: bool) -> int:
         """Send the state of time t [s] (one chunk); returns its stamp [us]."""
         stamp = codec.stamp_usec(t)
+        if self.occluded is not None and self.occluded(t):
+            outputs = {**outputs, "visible": 0.0}
         msgs = codec.state_messages(outputs, t)
         if heartbeat:
             msgs.insert(0, codec.heartbeat("vehicle"))
@@ -229,6 +266,10 @@ class PlantNode:
                 if bad is None:
                     self.handshake(y)
                 self.loop_start = time.perf_counter()
+                if self.on_loop_start is not None:
+                    self.on_loop_start(self.loop_start)
+                speed = cfg.speed if not lockstep else 1.0
+                recover = cfg.recover and not lockstep
                 for k in range(n_steps + 1):
                     t = k * h
                     if bad:
@@ -237,8 +278,15 @@ class PlantNode:
                         diverged, reason = True, bad
                         break
                     if not lockstep:
-                        lateness.append(self._pace(self.loop_start + t))
-                        if fs is None and k > 0:
+                        late = self._pace(self.loop_start + t / speed)
+                        lateness.append(late)
+                        self.step_starts.append(time.perf_counter())
+                        if cfg.slip_after_s is not None and late > cfg.slip_after_s / speed:
+                            self.loop_start += late      # do not race to catch up: slip the schedule
+                            self.slips.append((t, late))
+                    self.t_now = t
+                    if not lockstep:
+                        if (fs is None or recover) and k > 0:
                             self.publish(y, t, heartbeat=k % self._every == 0)
                     sp = None
                     if fs is None:
@@ -246,10 +294,27 @@ class PlantNode:
                         if sp is None:
                             self._settle()
                             fs = self._fire_failsafe(t, y)
+                    else:
+                        since = t - fs["t_fire_s"]
+                        if fs["descent_t_s"] is None and since >= cfg.failsafe.hold_s - 0.5 * h:
+                            fs["descent_t_s"] = t
+                            self._event(t, "failsafe_descent", detail=f"hover-hold over, descending at "
+                                        f"{cfg.failsafe.descent_rate_mps:g} m/s (latched)")
+                        elif recover and fs["descent_t_s"] is None:
+                            sp = self._recovered(t)
+                            if sp is not None:
+                                fs["recovered_t_s"] = t
+                                self._event(t, "failsafe_recovered", detail=(
+                                    f"{cfg.recover_setpoints} fresh setpoints in a row (newest of t = "
+                                    f"{sp.stamp_usec / 1e6:.3f} s); blending back over {cfg.resume_blend_s:g} s"))
+                                self._blend = (t, fs["psi_hold"])
+                                fs = None
                     if fs is not None and t - fs["t_fire_s"] >= cfg.failsafe.duration_s - 0.5 * h:
                         self._record(t, y, None, None)
                         diverged, reason = True, fs["reason"]
                         break
+                    if sp is not None and not lockstep:
+                        self.ages.append(t - sp.stamp_usec / 1e6)
                     cmd = self._command(sp, fs, vehicle, y, t)
                     if lockstep and sp is not None and sp.stamp_usec not in self.diags:
                         self._pending = (t, y, cmd, sp.stamp_usec)
@@ -290,8 +355,19 @@ class PlantNode:
             u, tau = vehicle.failsafe(self.cfg.failsafe, t - fs["t_fire_s"], fs["psi_hold"], y)
             return Command(u, tau, np.full(3, np.nan))
         if sp.tau is not None:
-            return Command(sp.u, sp.tau, np.full(3, np.nan))
-        return Command(sp.u, vehicle.rate_loop(sp.rates, sp.u, y, self.cfg.rate_time_constant_s), sp.rates)
+            cmd = Command(sp.u, sp.tau, np.full(3, np.nan))
+        else:
+            cmd = Command(sp.u, vehicle.rate_loop(sp.rates, sp.u, y, self.cfg.rate_time_constant_s), sp.rates)
+        if self._blend is not None:
+            # after a recovered failsafe: (1 - a) hover-hold + a setpoint, a from 0 to 1 (docs/hil.md)
+            t0, psi_hold = self._blend
+            a = (t - t0) / self.cfg.resume_blend_s if self.cfg.resume_blend_s > 0 else 1.0
+            if a >= 1.0:
+                self._blend = None
+            else:
+                u0, tau0 = vehicle.level(self.cfg.failsafe, 0.0, psi_hold, y)
+                cmd = Command((1.0 - a) * u0 + a * cmd.u, (1.0 - a) * tau0 + a * np.asarray(cmd.tau), cmd.rates_sp)
+        return cmd
 
     def _record(self, t: float, y: dict, cmd, diag) -> None:
         err = self._rec.record(t, y, cmd, diag)
@@ -337,8 +413,13 @@ class PlantNode:
                     t, cause, self.cfg.failsafe.hold_s, self.cfg.failsafe.descent_rate_mps)
         reason = (f"controller link lost: {cause}; failsafe (level hover-hold, then descent) flown "
                   f"for {self.cfg.failsafe.duration_s:g} s")
-        return {"t_fire_s": t, "cause": cause, "reason": reason, "psi_hold": y["psi"],
-                "last_setpoint_t_s": last}
+        fs = {"t_fire_s": t, "cause": cause, "reason": reason, "psi_hold": y["psi"],
+              "last_setpoint_t_s": last, "descent_t_s": None, "recovered_t_s": None}
+        self._blend = None
+        self._fresh, self._fresh_stamp = 0, -1 if self.latest is None else self.latest.stamp_usec
+        self.episodes.append(fs)
+        self.events.append({"t_s": round(t, 6), "event": "failsafe_fired", "detail": cause})
+        return fs
 
     def _say_goodbye(self) -> None:
         try:
@@ -359,18 +440,72 @@ class PlantNode:
             "stale_setpoints": self.stale, "foreign_heartbeats": self.foreign_heartbeats,
             "round_trip_us": ({"median": float(np.median(rt)), "p99": float(np.percentile(rt, 99)),
                                "n": int(rt.size)} if rt.size else None),
-            "failsafe": None if fs is None else {k: fs[k] for k in ("t_fire_s", "cause", "last_setpoint_t_s")},
+            "failsafe": self._failsafe_summary(fs),
         }
+        if self.episodes:
+            extra["failsafe_episodes"] = [self._episode(e) for e in self.episodes]
+        if self.events:
+            extra["events"] = list(self.events)
+        if self.ages:
+            age = np.asarray(self.ages) * 1e3
+            extra["setpoint_age_ms"] = {"median": float(np.median(age)), "p99": float(np.percentile(age, 99)),
+                                        "max": float(age.max()), "mean": float(age.mean()), "n": int(age.size)}
         if lateness:
+            speed = self.cfg.speed
             late = np.asarray(lateness) * 1e6
-            span_s = (len(late) - 1) * h + (late[-1] - late[0]) / 1e6   # first to last step start
+            starts = np.asarray(self.step_starts)
+            span_s = starts[-1] - starts[0]     # first to last step start
+            jit = np.diff(starts) * 1e6 - h / speed * 1e6   # step interval minus its nominal h / speed, us
             extra["realtime"] = {
+                "speed": speed,
                 "achieved_rate_hz": (len(late) - 1) / span_s if len(late) > 1 else None,
+                "achieved_speed": (len(late) - 1) * h / span_s if len(late) > 1 else None,
                 "lateness_us": {"median": float(np.median(late)), "p99": float(np.percentile(late, 99)),
                                 "max": float(late.max())},
-                "overruns": int((late > h * 1e6).sum()),
+                "interval_jitter_us": ({"std": float(jit.std()), "p50_abs": float(np.median(np.abs(jit))),
+                                        "p99_abs": float(np.percentile(np.abs(jit), 99)),
+                                        "max_abs": float(np.abs(jit).max())} if jit.size else None),
+                "overruns": int((late > h / speed * 1e6).sum()),
+                "slips": len(self.slips), "slipped_wall_s": float(sum(s for _, s in self.slips)),
+                "largest_slip": (None if not self.slips else
+                                 {"t_s": max(self.slips, key=lambda x: x[1])[0],
+                                  "wall_s": max(s for _, s in self.slips)}),
             }
         return extra
+
+    # --- failsafe episodes ---------------------------------------------------------------
+    def _event(self, t: float, name: str, **info) -> None:
+        self.events.append({"t_s": round(t, 6), "event": name, **info})
+        log.warning("t = %.3f s: %s %s", t, name, info.get("detail", ""))
+
+    @staticmethod
+    def _episode(fs: dict) -> dict:
+        return {k: fs[k] for k in ("t_fire_s", "cause", "last_setpoint_t_s", "descent_t_s", "recovered_t_s")}
+
+    def _failsafe_summary(self, fs: dict | None) -> dict | None:
+        """The episode that ended the run, else the last one (recovered), else None."""
+        last = fs if fs is not None else (self.episodes[-1] if self.episodes else None)
+        if last is None:
+            return None
+        out = {k: last[k] for k in ("t_fire_s", "cause", "last_setpoint_t_s")}
+        if self.cfg.recover:
+            out.update(descent_t_s=last["descent_t_s"], recovered_t_s=last["recovered_t_s"])
+        return out
+
+    def _recovered(self, t: float) -> codec.Setpoint | None:
+        """During a recoverable failsafe: the setpoint to resume with, once ``recover_setpoints``
+        new fresh ones have arrived on consecutive steps; else None."""
+        sp = self.latest
+        if sp is None or t - sp.stamp_usec / 1e6 > self.cfg.timeout():
+            self._fresh = 0
+            return None
+        if sp.stamp_usec != self._fresh_stamp:
+            self._fresh_stamp = sp.stamp_usec
+            self._fresh += 1
+        if self._fresh >= self.cfg.recover_setpoints:
+            self._fresh = 0
+            return sp
+        return None
 
 
 def main(argv: list[str] | None = None) -> int:

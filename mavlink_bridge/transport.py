@@ -14,6 +14,7 @@ import os
 import queue
 import select
 import socket
+import time
 from typing import Protocol
 
 
@@ -94,22 +95,35 @@ class UdpTransport(_Closing):
 
 
 class FdTransport(_Closing):
-    """A byte stream on a file descriptor (the master side of a pty). Owns and closes ``fd``."""
+    """A byte stream on a file descriptor (the master side of a pty). Owns and closes ``fd``.
+
+    ``write_timeout_s``: None (default) waits until every byte is written (flow control: a
+    lockstep run never loses a byte); a number gives up after that long with the pty buffer full
+    (nobody reading the other end, as a UART whose receiver is gone), drops the rest of the chunk
+    and counts it in ``send_errors`` / ``dropped_bytes``.
+    """
 
     datagram = False
 
-    def __init__(self, fd: int):
+    def __init__(self, fd: int, write_timeout_s: float | None = None):
         self.fd = fd
         os.set_blocking(fd, False)
         self.send_errors = 0
+        self.dropped_bytes = 0
+        self.write_timeout_s = write_timeout_s
 
     def send(self, data: bytes) -> None:
         view = memoryview(data)
+        give_up = None if self.write_timeout_s is None else time.monotonic() + self.write_timeout_s
         while view:
             try:
                 view = view[os.write(self.fd, view):]
             except BlockingIOError:
-                select.select([], [self.fd], [], 1.0)
+                if give_up is not None and time.monotonic() >= give_up:
+                    self.send_errors += 1
+                    self.dropped_bytes += len(view)
+                    return
+                select.select([], [self.fd], [], 1.0 if give_up is None else give_up - time.monotonic())
             except OSError:
                 self.send_errors += 1
                 return
