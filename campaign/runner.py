@@ -15,7 +15,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import hashlib
-import inspect
 import json
 import logging
 import math
@@ -44,52 +43,11 @@ _PLUGIN_NAME = "helivs-fmu"
 # the task
 
 def _simulate(scenario, out_dir: Path, transport: str, fmu_path: str | None, keep: bool = False) -> dict:
-    """One co-simulation without figures, on the given FMU.
+    """One co-simulation on the given FMU, without figures (and without trajectory.csv unless kept)."""
+    from mavlink_bridge.launcher import run_cosim
 
-    Uses run_direct(..., fmu_path=, plots=False) when helivs offers those keywords, and
-    trajectory=False (no trajectory.csv) unless the run is kept. Until it does,
-    it gets the same effect by swapping, for the duration of the call and in this process only,
-    ``fmu_plant.ensure_fmu`` (run_direct and the plant node import it at call time) and
-    ``helivs.results.RunRecorder`` (for one whose finish() skips the figures). Tasks run one per
-    worker process (threads_per_worker=1), so the swap is not seen by anything else.
-    """
-    import fmu_plant
-    from helivs import cosim, results
-
-    if transport == "direct":
-        target = cosim.run_direct
-        kw = {}
-    else:
-        from mavlink_bridge.launcher import run_cosim
-        target = run_cosim
-        kw = {"transport": transport}
-    accepted = inspect.signature(target).parameters
-    patches = []
-    if fmu_path is not None:
-        if "fmu_path" in accepted:
-            kw["fmu_path"] = fmu_path
-        else:
-            patches.append((fmu_plant, "ensure_fmu", lambda *a, **k: Path(fmu_path)))
-    if "trajectory" in accepted and not keep:
-        kw["trajectory"] = False
-    if "plots" in accepted:
-        kw["plots"] = False
-    else:
-        base = results.RunRecorder
-
-        class _NoFigures(base):  # type: ignore[misc, valid-type]
-            def finish(self, diverged, reason, extra=None, plots=True):
-                return base.finish(self, diverged, reason, extra, plots=False)
-
-        patches.append((results, "RunRecorder", _NoFigures))
-    saved = [(obj, name, getattr(obj, name)) for obj, name, _ in patches]
-    try:
-        for obj, name, value in patches:
-            setattr(obj, name, value)
-        return target(scenario, out_dir, **kw)
-    finally:
-        for obj, name, value in saved:
-            setattr(obj, name, value)
+    return run_cosim(scenario, out_dir, transport=transport, fmu_path=fmu_path, plots=False,
+                     trajectory=keep)
 
 
 def _worker_name() -> str:

@@ -148,8 +148,15 @@ def setpoint_message(cmd: Command, stamp: int, mode: str, limits: SetpointLimits
     raise ValueError(f"unknown controller mode {mode!r} (torque|rate)")
 
 
-def diagnostics_message(diag: dict, stamp: int):
-    """Controller ``diagnostics()`` -> IBVS_DIAGNOSTICS (NaN where the controller has none)."""
+def diagnostics_message(diag: dict | tuple, stamp: int):
+    """Controller diagnostics -> IBVS_DIAGNOSTICS (NaN where the controller has none).
+
+    ``diag`` is a ``diagnostics()`` dict or the (theta_hat_norm, e_norm, e1_u, e1_v) tuple of a
+    controller's ``trace()``.
+    """
+    if isinstance(diag, tuple):
+        return mav.MAVLink_ibvs_diagnostics_message(stamp, float(diag[0]), float(diag[1]),
+                                                    [float(diag[2]), float(diag[3])])
     e1 = diag.get("e1")
     e1 = [float(e1[0]), float(e1[1])] if e1 is not None else [math.nan, math.nan]
     return mav.MAVLink_ibvs_diagnostics_message(stamp, float(diag.get("theta_hat_norm", math.nan)),

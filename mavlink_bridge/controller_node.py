@@ -206,7 +206,8 @@ class ControllerNode:
         self.compute_s.append(time.perf_counter() - t0)
         self.step_s.append(t1 - t0)
         if self.cfg.diagnostics:
-            reply.append(codec.diagnostics_message(self.ctrl.diagnostics(), stamp))
+            trace = getattr(self.ctrl, "trace", None)      # the cheap per-step subset, if offered
+            reply.append(codec.diagnostics_message(trace() if trace else self.ctrl.diagnostics(), stamp))
             self.link.send(reply[-1])
         self.last_stamp, self.last_reply = stamp, tuple(reply)
         self.steps += 1

@@ -128,7 +128,8 @@ class _ControllerThread:
 def run_cosim(scenario, out_dir: str | Path, transport: str = "udp", mode: str = "lockstep",
               controller_mode: str = "torque", progress=None, signing_key: bytes | None = None,
               plant_cfg: PlantNodeConfig | None = None, grace_s: float = 5.0,
-              controller_factory: str = "controller:make_controller") -> dict:
+              controller_factory: str = "controller:make_controller", *, fmu_path: str | Path | None = None,
+              plots: bool = True, trajectory: bool = True) -> dict:
     """Run ``scenario`` with every process it needs; write results to ``out_dir``.
 
     Parameters
@@ -151,6 +152,8 @@ def run_cosim(scenario, out_dir: str | Path, transport: str = "udp", mode: str =
         How long the controller may take to exit after the run, s.
     controller_factory : str
         "MODULE:FUNC" building the controller from a ControllerConfig (the controller library).
+    fmu_path, plots, trajectory
+        As in helivs.cosim.run_direct (the FMU to run; write figures / trajectory.csv).
 
     Returns
     -------
@@ -159,7 +162,8 @@ def run_cosim(scenario, out_dir: str | Path, transport: str = "udp", mode: str =
     """
     if transport == "direct":
         from helivs.cosim import run_direct
-        return run_direct(scenario, out_dir, progress=progress)
+        return run_direct(scenario, out_dir, progress=progress, fmu_path=fmu_path, plots=plots,
+                          trajectory=trajectory)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     tlog = out / "link.tlog"
@@ -191,7 +195,8 @@ def run_cosim(scenario, out_dir: str | Path, transport: str = "udp", mode: str =
             node = PlantNode(link, cfg)
             node.peer_alive = peer.alive
             node.extra_at_end = lambda: {"transport": transport, **peer.stop(grace_s)}
-            return node.run(scenario, out, progress=progress)
+            return node.run(scenario, out, progress=progress, fmu_path=fmu_path, plots=plots,
+                            trajectory=trajectory)
     finally:
         if peer is not None:
             peer.stop(0.0)

@@ -238,29 +238,33 @@ class PlantNode:
                              f"{self.cfg.startup_timeout_s:g} s of start")
 
     # --- the run -------------------------------------------------------------------------
-    def run(self, scenario, out_dir: str | Path, progress=None) -> dict:
+    def run(self, scenario, out_dir: str | Path, progress=None, *, fmu_path: str | Path | None = None,
+            plots: bool = True, trajectory: bool = True) -> dict:
         """Co-simulate ``scenario``; write results to ``out_dir``; return the summary.
 
-        In lockstep the row of step k is written while the controller computes step k + 1 (when
+        ``fmu_path`` (default ``fmu_plant.ensure_fmu()``), ``plots`` and ``trajectory`` as in
+        helivs.cosim.run_direct. In lockstep the row of step k is written while the controller computes step k + 1 (when
         its IBVS_DIAGNOSTICS arrives), so recording overlaps the other process.
         """
         from fmu_plant import PARAMETER_DEFAULTS, FMUError, Plant, ensure_fmu
         from helivs.cosim import divergence_reason
         from helivs.results import RunRecorder
 
-        if getattr(scenario, "input_delay_s", 0.0):
-            raise ValueError("scenario.input_delay_s is implemented by the direct transport only")
+        for name in ("input_delay_s", "pixel_noise_px"):
+            if getattr(scenario, name, 0.0):
+                raise ValueError(f"scenario.{name} is implemented by the direct transport only "
+                                 f"(over MAVLink use `helivs hil --impair` for link delay)")
         cfg, h = self.cfg, scenario.period_s
         self.h, lockstep = h, cfg.mode == "lockstep"
         n_steps = int(round(scenario.duration_s / h))
         vehicle = VehicleModel.from_params({**PARAMETER_DEFAULTS, **scenario.plant_params},
                                            cfg.limits.thrust_max_n)
-        self._rec, self._progress, self._every = RunRecorder(out_dir, scenario.targets), progress, round(1 / h)
+        self._rec, self._progress, self._every = RunRecorder(out_dir, scenario.targets, trajectory=trajectory), progress, round(1 / h)
         fs: dict | None = None
         diverged, reason, lateness = False, "completed", []
         wall0 = time.perf_counter()
         try:
-            with Plant(ensure_fmu(), scenario.plant_params) as plant:
+            with Plant(fmu_path or ensure_fmu(), scenario.plant_params) as plant:
                 y = plant.outputs()
                 bad = divergence_reason(y)
                 if bad is None:
@@ -346,7 +350,7 @@ class PlantNode:
             extra = self._extra(scenario, wall0, fs, lateness, h)
             if self.extra_at_end is not None:
                 extra.update(self.extra_at_end())
-            summary = self._rec.finish(diverged, reason, extra)
+            summary = self._rec.finish(diverged, reason, extra, plots=plots)
         log.info("run ended: %s", reason)
         return summary
 

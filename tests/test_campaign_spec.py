@@ -184,31 +184,17 @@ def test_report_from_synthetic_results(tmp_path):
     assert "120 of 120 runs recorded" in md and "Failed runs (1" in md and "only paper" in md
 
 
-def test_simulate_uses_hooks_when_offered_else_swaps_and_restores(monkeypatch, tmp_path):
+def test_simulate_runs_the_given_fmu_without_figures(tmp_path):
     import fmu_plant
-    from helivs import cosim, results
     from campaign.runner import _simulate
+    from helivs.scenario import load_scenario
 
-    seen = {}
-
-    def with_hooks(scenario, out_dir, progress=None, *, fmu_path=None, plots=True, trajectory=True):
-        seen.update(fmu_path=fmu_path, plots=plots, trajectory=trajectory,
-                    ensure=fmu_plant.ensure_fmu, recorder=results.RunRecorder)
-        return {}
-
-    ensure0, rec0 = fmu_plant.ensure_fmu, results.RunRecorder
-    monkeypatch.setattr(cosim, "run_direct", with_hooks)
-    _simulate(None, tmp_path, "direct", "/x/Helicopter.fmu")
-    assert seen == {"fmu_path": "/x/Helicopter.fmu", "plots": False, "trajectory": False,
-                    "ensure": ensure0, "recorder": rec0}
-
-    def legacy(scenario, out_dir, progress=None):
-        seen.update(fmu=fmu_plant.ensure_fmu(), recorder=results.RunRecorder)
-        raise RuntimeError("boom")
-
-    monkeypatch.setattr(cosim, "run_direct", legacy)
-    with pytest.raises(RuntimeError):
-        _simulate(None, tmp_path, "direct", "/x/Helicopter.fmu")
-    assert str(seen["fmu"]) == "/x/Helicopter.fmu" and issubclass(seen["recorder"], rec0)
-    assert seen["recorder"] is not rec0
-    assert fmu_plant.ensure_fmu is ensure0 and results.RunRecorder is rec0      # restored after a raise
+    fmu = fmu_plant.ensure_fmu(tmp_path / "fmu")
+    scenario = load_scenario("paper", duration_s=0.1)
+    s = _simulate(scenario, tmp_path / "lean", "direct", str(fmu))
+    assert s["steps"] == 50 and (tmp_path / "lean" / "summary.json").exists()
+    assert not (tmp_path / "lean" / "trajectory.csv").exists() and not list((tmp_path / "lean").glob("*.png"))
+    _simulate(scenario, tmp_path / "kept", "direct", str(fmu), keep=True)
+    assert (tmp_path / "kept" / "trajectory.csv").exists()
+    with pytest.raises(Exception):
+        _simulate(scenario, tmp_path / "bad", "direct", str(tmp_path / "missing.fmu"))
