@@ -31,6 +31,9 @@ def test_input_delay_shifts_the_applied_commands_by_whole_periods(tmp_path):
     # runs see the same plant until the delayed inputs differ, so compare the first 6 rows
     assert [r["tau_y"] for r in d[:6]] == [p[0]["tau_y"]] * 6
     assert d[5]["u"] == p[0]["u"]
+    # the plant saw the same input over [0, h), so the command computed at t = h is the same in
+    # both runs; the delayed run applies it 5 periods later
+    assert p[1]["u"] != p[0]["u"] and d[6]["u"] == p[1]["u"] and d[6]["tau_y"] == p[1]["tau_y"]
 
 
 def test_pixel_noise_is_seeded_and_changes_only_the_measurement(tmp_path):
