@@ -126,3 +126,27 @@ def load() -> ModuleType:
 def clear_cache() -> None:
     """Delete the cache directory (tests use it to check regeneration)."""
     shutil.rmtree(cache_dir(), ignore_errors=True)
+
+
+def read_tlog(path: str | Path) -> list:
+    """Every message of a tlog (8-byte big-endian us time + frame), decoded with this dialect.
+
+    Parameters
+    ----------
+    path : path
+        A ``link.tlog`` / ``controller.tlog`` written by the bridge (or any MAVLink 2 tlog).
+
+    Returns
+    -------
+    list of pymavlink messages, in file order.
+    """
+    from pymavlink import mavutil
+
+    saved, mavutil.mavlink = mavutil.mavlink, load()
+    try:
+        log, out = mavutil.mavlink_connection(str(path)), []
+        while (m := log.recv_match()) is not None:
+            out.append(m)
+        return out
+    finally:
+        mavutil.mavlink = saved

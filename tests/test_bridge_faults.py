@@ -48,18 +48,6 @@ def csv_rows(path: Path) -> np.ndarray:
     return np.array(rows, dtype=float)
 
 
-def tlog_messages(path: Path) -> list:
-    from pymavlink import mavutil
-    saved, mavutil.mavlink = mavutil.mavlink, dialect.load()
-    try:
-        log, out = mavutil.mavlink_connection(str(path)), []
-        while (m := log.recv_match()) is not None:
-            out.append(m)
-        return out
-    finally:
-        mavutil.mavlink = saved
-
-
 def test_controller_killed_mid_run_fires_the_failsafe(tmp_path):
     scenario = load_scenario("paper", duration_s=30.0)
     ours = UdpTransport("127.0.0.1", 0, listen=True)
@@ -86,7 +74,7 @@ def test_controller_killed_mid_run_fires_the_failsafe(tmp_path):
     after = rows[t > fs["t_fire_s"] + 1.0]
     assert np.abs(after[:, COLUMNS.index("phi")]).max() < 0.05        # levelled
     assert after[-1, COLUMNS.index("vz")] == pytest.approx(1.0, abs=0.3)  # descending
-    msgs = tlog_messages(tmp_path / "link.tlog")
+    msgs = dialect.read_tlog(tmp_path / "link.tlog")
     types = {m.get_type() for m in msgs}
     assert {"ATTITUDE", "LOCAL_POSITION_NED", "IMAGE_FEATURES", "THRUST_TORQUE_SETPOINT"} <= types
     assert "BAD_DATA" not in types
@@ -118,7 +106,7 @@ def test_plant_killed_makes_the_controller_exit_nonzero(tmp_path):
     assert ctrl.returncode == 3
     assert b"plant went silent" in err and b"vehicle 1/1" in err
     assert len(csv_rows(csv)) > 100                       # every complete row parses
-    msgs = tlog_messages(tmp_path / "link.tlog")
+    msgs = dialect.read_tlog(tmp_path / "link.tlog")
     assert len(msgs) > 300 and "BAD_DATA" not in {m.get_type() for m in msgs}
 
 
@@ -210,6 +198,6 @@ def test_signed_udp_run_passes_the_key_through_the_environment(tmp_path):
     s = run_cosim(load_scenario("paper", duration_s=0.3), tmp_path, transport="udp", signing_key=key,
                   controller_factory=HOVER)
     assert s["reason"] == "completed" and s["rejected_messages"] == 0 and s["controller_exit_code"] == 0
-    msgs = tlog_messages(tmp_path / "link.tlog")
+    msgs = dialect.read_tlog(tmp_path / "link.tlog")
     assert msgs and all(m.get_header().incompat_flags & mav.MAVLINK_IFLAG_SIGNED for m in msgs)
     assert key.hex() not in (tmp_path / "controller.log").read_text()

@@ -40,18 +40,6 @@ def col(a, name):
     return a[:, COLUMNS.index(name)]
 
 
-def tlog(path):
-    from pymavlink import mavutil
-    saved, mavutil.mavlink = mavutil.mavlink, dialect.load()
-    try:
-        log, out = mavutil.mavlink_connection(str(path)), []
-        while (m := log.recv_match()) is not None:
-            out.append(m)
-        return out
-    finally:
-        mavutil.mavlink = saved
-
-
 def events(r, name):
     return [e for e in r["events"] if e["event"] == name]
 
@@ -133,8 +121,8 @@ def test_killing_the_controller_ends_in_the_descent_and_loses_nothing(tmp_path):
     assert np.allclose(np.diff(t), H, atol=1e-9) and t[0] == 0.0
     assert np.isfinite(col(a, "u")[:-1]).all()
     # the plant's tlog has every setpoint it applied; the controller's tlog every one it sent
-    plant = tlog(tmp_path / "link.tlog")
-    ctrl = tlog(tmp_path / "controller.tlog")
+    plant = dialect.read_tlog(tmp_path / "link.tlog")
+    ctrl = dialect.read_tlog(tmp_path / "controller.tlog")
     assert "BAD_DATA" not in {m.get_type() for m in plant + ctrl}
     got = [m.time_usec for m in plant if m.get_type() == "THRUST_TORQUE_SETPOINT"]
     sent = [m.time_usec for m in ctrl if m.get_type() == "THRUST_TORQUE_SETPOINT" and m.get_srcComponent() == 191]
@@ -168,7 +156,7 @@ def test_feature_lost_from_view_is_passed_on_as_none_logged_and_not_chased(tmp_p
     [lost], [back] = events(r, "feature_lost"), events(r, "feature_regained")
     assert lost["t_s"] == pytest.approx(3.0, abs=0.01) and back["t_s"] == pytest.approx(6.0, abs=0.01)
     assert lost["source"] == back["source"] == "controller[0]"
-    seen = [m for m in tlog(tmp_path / "hold" / "controller.tlog") if m.get_type() == "IMAGE_FEATURES"]
+    seen = [m for m in dialect.read_tlog(tmp_path / "hold" / "controller.tlog") if m.get_type() == "IMAGE_FEATURES"]
     blind = [m.visible for m in seen if 3.0 <= m.time_usec / 1e6 < 6.0]
     assert blind and set(blind) == {0} and {m.visible for m in seen if m.time_usec < 2_990_000} == {1}
     [occ] = r["occlusions"]
@@ -195,7 +183,7 @@ def test_corrupted_bytes_are_rejected_by_crc_counted_and_never_applied(tmp_path,
     assert m["plant"]["rejections"]["bad_crc"] >= 0.5 * hit_up
     assert m["controller"][0]["rejections"]["bad_crc"] >= 0.5 * hit_down
     # never applied: every thrust/torque the FMU got is one the controller sent, bit for bit
-    sent = {(s.thrust, *s.tau) for s in tlog(tmp_path / "controller.tlog")
+    sent = {(s.thrust, *s.tau) for s in dialect.read_tlog(tmp_path / "controller.tlog")
             if s.get_type() == "THRUST_TORQUE_SETPOINT" and s.get_srcComponent() == 191}
     a = rows(tmp_path)
     t = col(a, "t")

@@ -17,11 +17,6 @@ from helivs.scenario import load_scenario
 from mavlink_bridge import dialect, hil
 from mavlink_bridge.impair import ImpairSpec
 
-#: the sampled delay margin of scenarios/hil.toml (same loop as paper.toml) measured with
-#: controller.stability.analyse on 2026-12-14: used only if that module cannot be imported
-MEASURED_DELAY_MARGIN_S = 0.374
-
-
 @pytest.fixture(scope="module")
 def scenario():
     return load_scenario("hil")
@@ -30,22 +25,7 @@ def scenario():
 @pytest.fixture(scope="module")
 def delay_margin(scenario):
     """The delay margin from controller.stability (the linear analysis of `helivs stability`)."""
-    try:
-        return hil.auto_delay_margin(scenario)["delay_margin_s"]
-    except ImportError:                     # pragma: no cover - the stability module is not there
-        return MEASURED_DELAY_MARGIN_S
-
-
-def tlog(path):
-    from pymavlink import mavutil
-    saved, mavutil.mavlink = mavutil.mavlink, dialect.load()
-    try:
-        log, out = mavutil.mavlink_connection(str(path)), []
-        while (m := log.recv_match()) is not None:
-            out.append(m)
-        return out
-    finally:
-        mavutil.mavlink = saved
+    return hil.auto_delay_margin(scenario)["delay_margin_s"]
 
 
 def test_realtime_k1_over_the_serial_pty_at_921600_baud(scenario, tmp_path):
@@ -84,7 +64,7 @@ def test_realtime_k1_over_the_serial_pty_at_921600_baud(scenario, tmp_path):
                  "hil_report.json", "hil_image_error.png", "fig3a_image_error.png"):
         assert (tmp_path / name).stat().st_size > 0, name
     assert json.loads((tmp_path / "hil_report.json").read_text())["timing"] == tm
-    types = {x.get_type() for x in tlog(tmp_path / "controller.tlog")}
+    types = {x.get_type() for x in dialect.read_tlog(tmp_path / "controller.tlog")}
     assert {"ATTITUDE", "IMAGE_FEATURES", "THRUST_TORQUE_SETPOINT"} <= types and "BAD_DATA" not in types
 
 
