@@ -40,6 +40,20 @@ class Targets:
 _ROW_FORMAT = ",".join(["%r"] * len(COLUMNS)) + "\n"
 
 
+def convergence_verdict(first_max_px: float, last_max_px: float, diverged: bool) -> str:
+    """The project's one trend criterion on the image error of a short run.
+
+    "converges": not diverged and the largest error over the last window is below half the
+    largest over the first; "diverges": diverged, or the last window is worse than the first;
+    otherwise "inconclusive". (Used by the stability cross-checks and the HIL rehearsal.)
+    """
+    if not diverged and last_max_px < 0.5 * first_max_px:
+        return "converges"
+    if diverged or last_max_px > first_max_px:
+        return "diverges"
+    return "inconclusive"
+
+
 def diag_row(diag: dict | tuple | None) -> tuple[float, float, float, float]:
     """Map controller diagnostics onto ``DIAG_COLUMNS`` (NaN where absent).
 

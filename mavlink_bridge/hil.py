@@ -41,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
+from helivs.results import convergence_verdict
 from mavlink_bridge import budget
 from mavlink_bridge.impair import ImpairedTransport, ImpairSpec, SpecError, parse_time
 
@@ -408,21 +409,14 @@ def _trajectory(out: Path) -> dict[str, np.ndarray]:
 
 
 def convergence(t: np.ndarray, err: np.ndarray, diverged: bool, window_s: float) -> dict:
-    """First vs last window of the image error, with the criterion of
-    ``controller.stability.convergence``: "converges" (not diverged and max over the last window
-    < 1/2 of the max over the first), "diverges" (diverged, or last > first), else "inconclusive"."""
+    """First vs last window of the image error, judged by helivs.results.convergence_verdict."""
     ok = np.isfinite(err)
     if not ok.any():
         return {"verdict": "diverges" if diverged else "inconclusive", "first_max_px": None, "last_max_px": None}
     tt, ee = t[ok], err[ok]
     first = float(ee[tt <= tt[0] + window_s].max())
     last = float(ee[tt >= t[-1] - window_s].max()) if (tt >= t[-1] - window_s).any() else math.inf
-    if not diverged and last < 0.5 * first:
-        v = "converges"
-    elif diverged or last > first:
-        v = "diverges"
-    else:
-        v = "inconclusive"
+    v = convergence_verdict(first, last, diverged)
     return {"verdict": v, "first_max_px": first, "last_max_px": last, "ratio": last / first,
             "window_s": window_s, "initial_px": float(ee[0]), "final_px": float(ee[-1])}
 

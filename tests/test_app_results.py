@@ -92,3 +92,12 @@ def test_targets_are_taken_and_nan_targets_rejected():
     assert math.isclose(s.targets.z_bar, -20.0)
     with pytest.raises(ScenarioError, match="targets"):
         build_scenario({"targets": {"y_d": [math.nan, 280.0]}})
+
+
+@pytest.mark.parametrize("first, last, diverged, verdict", [
+    (10.0, 4.9, False, "converges"), (10.0, 5.0, False, "inconclusive"),
+    (10.0, 10.1, False, "diverges"), (10.0, 1.0, True, "diverges"),
+])
+def test_convergence_verdict(first, last, diverged, verdict):
+    from helivs.results import convergence_verdict
+    assert convergence_verdict(first, last, diverged) == verdict

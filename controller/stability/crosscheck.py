@@ -158,13 +158,9 @@ def convergence(run: dict, window_s: float = 5.0) -> dict:
     t, e = run["t"], run["image_error_px"]
     first = float(np.nanmax(e[t <= t[0] + window_s]))
     last = float(np.nanmax(e[t >= t[-1] - window_s]))
+    from helivs.results import convergence_verdict
     dv = bool(run["summary"]["diverged"])
-    if not dv and last < 0.5 * first:
-        v = "converges"
-    elif dv or last > first:
-        v = "diverges"
-    else:
-        v = "inconclusive"
+    v = convergence_verdict(first, last, dv)
     return dict(first_max_px=first, last_max_px=last, diverged=dv,
                 reason=run["summary"]["reason"], sim_time_s=float(t[-1]), verdict=v)
 
