@@ -188,7 +188,7 @@ class _Peers:
         self.before_restart = None
 
     def start(self):
-        from mavlink_bridge.launcher import _ControllerProcess
+        from mavlink_bridge.launcher import ControllerProcess
         i = len(self.procs)
         if i > 0 and self.before_restart is not None:
             self.before_restart()
@@ -201,7 +201,7 @@ class _Peers:
             args += ["--max-gap", repr(gap)]
         if not self.cfg.diagnostics:
             args.append("--no-diagnostics")
-        p = _ControllerProcess(self.url, self.scenario, self.cfg.controller_mode, self.cfg.signing_key,
+        p = ControllerProcess(self.url, self.scenario, self.cfg.controller_mode, self.cfg.signing_key,
                                self.out / "controller.log", self.cfg.controller_factory, tuple(args),
                                append_log=i > 0)
         with self.lock:

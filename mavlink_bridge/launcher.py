@@ -37,7 +37,7 @@ CONTROLLER_IDS = (1, mav.MAV_COMP_ID_ONBOARD_COMPUTER)
 SERIAL_BAUD = 921600
 
 
-class _ControllerProcess:
+class ControllerProcess:
     """The controller subprocess: start, wait with grace, terminate its process group."""
 
     def __init__(self, url: str, scenario, controller_mode: str, key: bytes | None, log_path: Path,
@@ -94,7 +94,7 @@ class _ControllerProcess:
             pass
 
 
-class _ControllerThread:
+class ControllerThread:
     """The controller node on a thread (memory transport)."""
 
     def __init__(self, transport, scenario, controller_mode: str, key: bytes | None, factory: str):
@@ -188,9 +188,9 @@ def run_cosim(scenario, out_dir: str | Path, transport: str = "udp", mode: str =
     try:
         with Link(ours, plant_cfg_link) as link:
             if transport == "memory":
-                peer = _ControllerThread(theirs, scenario, controller_mode, signing_key, controller_factory)
+                peer = ControllerThread(theirs, scenario, controller_mode, signing_key, controller_factory)
             else:
-                peer = _ControllerProcess(url, scenario, controller_mode, signing_key, out / "controller.log",
+                peer = ControllerProcess(url, scenario, controller_mode, signing_key, out / "controller.log",
                                           controller_factory)
             node = PlantNode(link, cfg)
             node.peer_alive = peer.alive

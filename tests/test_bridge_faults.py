@@ -144,8 +144,8 @@ def _run(tmp_path, name, key=None, attack=False):
     scenario = load_scenario("paper", duration_s=1.5)
     ours, theirs = MemoryTransport.pair()
     hostile = _Hostile(ours._rx, key) if attack else None
-    from mavlink_bridge.launcher import _ControllerThread
-    peer = _ControllerThread(theirs, scenario, "torque", key, "controller:make_controller")
+    from mavlink_bridge.launcher import ControllerThread
+    peer = ControllerThread(theirs, scenario, "torque", key, "controller:make_controller")
     with Link(ours, LinkConfig(1, 1, key)) as link:
         s = PlantNode(link, PlantNodeConfig()).run(scenario, tmp_path / name, hostile)
     peer.stop(5.0)

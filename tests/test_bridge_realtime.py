@@ -10,7 +10,7 @@ import numpy as np
 
 from helivs import cli
 from helivs.scenario import load_scenario
-from mavlink_bridge.launcher import _ControllerProcess, run_cosim
+from mavlink_bridge.launcher import ControllerProcess, run_cosim
 from mavlink_bridge.link import Link, LinkConfig
 from mavlink_bridge.plant_node import PlantNode, PlantNodeConfig
 from mavlink_bridge.transport import UdpTransport
@@ -35,7 +35,7 @@ def test_realtime_keeps_pace_and_follows_the_lockstep_run(tmp_path):
 def test_realtime_failsafe_fires_within_its_timeout(tmp_path):
     scenario = load_scenario("paper", duration_s=20.0)
     ours = UdpTransport("127.0.0.1", 0, listen=True)
-    peer = _ControllerProcess("udpout:127.0.0.1:%d" % ours.address[1], scenario, "torque", None,
+    peer = ControllerProcess("udpout:127.0.0.1:%d" % ours.address[1], scenario, "torque", None,
                               tmp_path / "controller.log", "mavlink_bridge.onboard:hover_controller")
 
     def kill(t, _err):

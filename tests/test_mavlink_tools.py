@@ -16,7 +16,7 @@ import pytest
 
 from helivs.scenario import load_scenario
 from mavlink_bridge import dialect
-from mavlink_bridge.launcher import _ControllerProcess, run_cosim
+from mavlink_bridge.launcher import ControllerProcess, run_cosim
 from mavlink_bridge.link import Link, LinkConfig
 from mavlink_bridge.plant_node import PlantNode, PlantNodeConfig
 from mavlink_bridge.transport import UdpTransport
@@ -93,7 +93,7 @@ def test_mavproxy_as_router_keeps_the_lockstep_run_identical(tmp_path):
     try:
         time.sleep(3.0)                                  # MAVProxy binds its --out port
         assert router.poll() is None
-        peer = _ControllerProcess(f"udpout:127.0.0.1:{ctrl_port}", scenario, "torque", None,
+        peer = ControllerProcess(f"udpout:127.0.0.1:{ctrl_port}", scenario, "torque", None,
                                   out / "controller.log", "controller:make_controller")
         with Link(ours, LinkConfig(1, 1, tlog=out / "link.tlog")) as link:
             node = PlantNode(link, PlantNodeConfig(setpoint_timeout_s=5.0))

@@ -236,10 +236,10 @@ class SitlRun:
 
     # --- engagement --------------------------------------------------------------------
     def start_controller(self) -> None:
-        from mavlink_bridge.launcher import _ControllerProcess
+        from mavlink_bridge.launcher import ControllerProcess
         sc = dataclasses.replace(self.scenario, period_s=self.camera_period)
         url = "udpout:127.0.0.1:%d" % self.router.ctl.address[1]
-        self.controller = _ControllerProcess(url, sc, "rate", None, self.out / "controller.log", self.factory)
+        self.controller = ControllerProcess(url, sc, "rate", None, self.out / "controller.log", self.factory)
 
     def fly(self) -> dict:
         """Engage and record ``duration_s`` of vehicle time; returns the summary."""
