@@ -21,8 +21,12 @@ def _progress(t: float, err: float) -> None:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from helivs.scenario import load_scenario
-    scenario = load_scenario(args.scenario, duration_s=args.duration)
+    from helivs.scenario import ScenarioError, load_scenario
+    try:
+        scenario = load_scenario(args.scenario, duration_s=args.duration)
+    except ScenarioError as exc:
+        print(f"helivs run: {exc}", file=sys.stderr)
+        return 2
     out = Path(args.out or f"runs/{scenario.name}")
     progress = None if args.quiet else _progress
     if args.transport == "direct":

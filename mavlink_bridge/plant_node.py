@@ -339,6 +339,8 @@ class PlantNode:
                 self._settle()
         except ControllerLost as exc:
             diverged, reason = True, str(exc)
+        except FMUError as exc:        # e.g. a parameter the FMU refuses (m <= 0): the scenario is bad
+            diverged, reason = True, f"plant refused the scenario: {exc}"
         except BaseException as exc:
             diverged, reason = True, ("interrupted" if isinstance(exc, KeyboardInterrupt)
                                       else f"internal error: {exc!r}")

@@ -58,3 +58,13 @@ def test_no_trajectory_no_plots_still_writes_the_summary(tmp_path):
 def test_fmu_path_is_used(tmp_path):
     with pytest.raises(Exception):
         run_direct(load_scenario("paper", duration_s=0.1), tmp_path, fmu_path=tmp_path / "missing.fmu")
+
+
+@pytest.mark.parametrize("transport", ["direct", "udp"])
+def test_a_parameter_the_fmu_refuses_ends_the_run_with_its_reason(tmp_path, transport):
+    from mavlink_bridge.launcher import run_cosim
+    s = load_scenario("paper", duration_s=0.5, overrides={"plant": {"m": -1.0}})
+    summary = run_cosim(s, tmp_path, transport=transport)          # no exception escapes
+    assert summary["diverged"] and summary["steps"] == 0
+    assert summary["reason"].startswith("plant refused the scenario") and "m = -1" in summary["reason"]
+    assert json.loads((tmp_path / "summary.json").read_text())["reason"] == summary["reason"]
