@@ -29,22 +29,33 @@ def _cmd_run(args: argparse.Namespace) -> int:
         return 2
     out = Path(args.out or f"runs/{scenario.name}")
     progress = None if args.quiet else _progress
-    if args.transport == "direct":
-        if args.controller_mode == "rate":
-            print("helivs run: rate mode needs the plant node's body-rate loop (an autopilot's job); "
-                  "use a MAVLink transport (udp, serial, memory)", file=sys.stderr)
-            return 2
-        from helivs.cosim import run_direct
-        summary = run_direct(scenario, out, progress=progress)
-    else:
-        from mavlink_bridge.launcher import run_cosim
-        summary = run_cosim(scenario, out, transport=args.transport, mode=args.mode,
-                            controller_mode=args.controller_mode, progress=progress)
+    from fmu_plant import FMUError
+    try:
+        summary = _run(scenario, out, args, progress)
+    except FMUError as exc:
+        print(f"\nhelivs run: the plant refused the scenario: {exc} (summary in {out}/)", file=sys.stderr)
+        return 2
+    if summary is None:
+        return 2
     if progress:
         print(file=sys.stderr)
     print(json.dumps(summary, indent=2))
     print(f"results in {out}/", file=sys.stderr)
     return 1 if summary.get("diverged") else 0
+
+
+def _run(scenario, out: Path, args: argparse.Namespace, progress) -> dict | None:
+    """Run with the transport of ``args``; None if the options do not go together."""
+    if args.transport == "direct":
+        if args.controller_mode == "rate":
+            print("helivs run: rate mode needs the plant node's body-rate loop (an autopilot's job); "
+                  "use a MAVLink transport (udp, serial, memory)", file=sys.stderr)
+            return None
+        from helivs.cosim import run_direct
+        return run_direct(scenario, out, progress=progress)
+    from mavlink_bridge.launcher import run_cosim
+    return run_cosim(scenario, out, transport=args.transport, mode=args.mode,
+                     controller_mode=args.controller_mode, progress=progress)
 
 
 #: Subcommands that are whole programs of their own: ``helivs NAME ARGS`` = ``NAME`` module's main(ARGS).

@@ -152,8 +152,8 @@ def run_direct(scenario, out_dir: str | Path, progress=None, *, fmu_path: str | 
                 except FMUError as exc:
                     diverged, reason = True, f"plant rejected the step: {exc}"
                     break
-    except FMUError as exc:       # e.g. a parameter the FMU refuses (m <= 0): the scenario is bad
-        diverged, reason = True, f"plant refused the scenario: {exc}"
+    except FMUError as exc:       # e.g. a parameter the FMU refuses (m <= 0): a bad scenario, not an outcome
+        diverged, reason, failure = True, f"plant refused the scenario: {exc}", exc
     except BaseException as exc:  # noqa: BLE001 - record, write what we have, then re-raise
         diverged, reason, failure = True, f"internal error: {exc!r}", exc
     finally:

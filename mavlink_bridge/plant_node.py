@@ -339,8 +339,9 @@ class PlantNode:
                 self._settle()
         except ControllerLost as exc:
             diverged, reason = True, str(exc)
-        except FMUError as exc:        # e.g. a parameter the FMU refuses (m <= 0): the scenario is bad
+        except FMUError as exc:        # e.g. a parameter the FMU refuses (m <= 0): a bad scenario, not an outcome
             diverged, reason = True, f"plant refused the scenario: {exc}"
+            raise
         except BaseException as exc:
             diverged, reason = True, ("interrupted" if isinstance(exc, KeyboardInterrupt)
                                       else f"internal error: {exc!r}")

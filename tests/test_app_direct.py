@@ -61,10 +61,23 @@ def test_fmu_path_is_used(tmp_path):
 
 
 @pytest.mark.parametrize("transport", ["direct", "udp"])
-def test_a_parameter_the_fmu_refuses_ends_the_run_with_its_reason(tmp_path, transport):
+def test_a_parameter_the_fmu_refuses_raises_and_still_writes_the_summary(tmp_path, transport):
+    """A bad scenario is an error, not an outcome (campaigns record it as failed, not diverged)."""
+    from fmu_plant import FMUError
     from mavlink_bridge.launcher import run_cosim
     s = load_scenario("paper", duration_s=0.5, overrides={"plant": {"m": -1.0}})
-    summary = run_cosim(s, tmp_path, transport=transport)          # no exception escapes
+    with pytest.raises(FMUError, match="m = -1"):
+        run_cosim(s, tmp_path, transport=transport)
+    summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["diverged"] and summary["steps"] == 0
     assert summary["reason"].startswith("plant refused the scenario") and "m = -1" in summary["reason"]
-    assert json.loads((tmp_path / "summary.json").read_text())["reason"] == summary["reason"]
+
+
+def test_cli_reports_a_refused_scenario_without_a_traceback(tmp_path):
+    import subprocess
+    import sys
+    toml = tmp_path / "bad.toml"
+    toml.write_text('name = "bad"\n[plant]\nm = -1.0\n')
+    r = subprocess.run([sys.executable, "-m", "helivs", "run", str(toml), "--transport", "direct",
+                        "--out", str(tmp_path / "out"), "-q"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "refused the scenario" in r.stderr and "Traceback" not in r.stderr
