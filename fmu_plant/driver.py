@@ -385,14 +385,19 @@ class Plant:
             self._check("fmi2GetReal", status)
         return np.frombuffer(self._out_buf, dtype=np.float64).copy()
 
-    def get(self, name: str) -> float:
-        """Any variable by name (parameters, inputs, outputs, der(...)); Booleans as 0.0/1.0."""
+    def _select(self, name: str):
+        """Look ``name`` up and load its value reference into the one-element buffer."""
         v = self._vars.get(name)
         if v is None:
             raise KeyError(f"no variable {name!r} in the FMU")
         self._alive()
         del self._log[:]
         self._one_vr[0] = v.valueReference
+        return v
+
+    def get(self, name: str) -> float:
+        """Any variable by name (parameters, inputs, outputs, der(...)); Booleans as 0.0/1.0."""
+        v = self._select(name)
         if v.type == "Boolean":
             self._check("fmi2GetBoolean", self._raw_get_bool(self._comp, self._one_vr, self._n1, self._one_ibuf))
             return 1.0 if self._one_ibuf[0] else 0.0
@@ -401,12 +406,7 @@ class Plant:
 
     def set(self, name: str, value: float) -> None:
         """Set one Real variable by name (inputs; parameters are rejected by the FMU after init)."""
-        v = self._vars.get(name)
-        if v is None:
-            raise KeyError(f"no variable {name!r} in the FMU")
-        self._alive()
-        del self._log[:]
-        self._one_vr[0] = v.valueReference
+        self._select(name)
         self._one_buf[0] = value
         self._check("fmi2SetReal", self._raw_set_real(self._comp, self._one_vr, self._n1, self._one_buf))
 
