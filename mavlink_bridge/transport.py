@@ -18,6 +18,21 @@ import time
 from typing import Protocol
 
 
+
+def bind_or_explain(sock: socket.socket, host: str, port: int, kind: str, purpose: str = "",
+                    hint: str = "") -> None:
+    """Bind ``sock`` to (host, port); if that fails, close it and raise an OSError naming the port.
+
+    The message reads "{kind} port host:port[ for {purpose}] is busy (reason)[: {hint}]",
+    e.g. kind "UDP", purpose "the JSON physics backend", hint a likely cause.
+    """
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        what = f"{kind} port {host}:{port}" + (f" for {purpose}" if purpose else "")
+        raise OSError(exc.errno, f"{what} is busy ({exc.strerror})" + (f": {hint}" if hint else "")) from None
+
 class Transport(Protocol):
     """What :class:`mavlink_bridge.link.Link` needs from a transport."""
 

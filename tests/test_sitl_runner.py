@@ -137,5 +137,6 @@ def test_setup_sequence_against_a_fake_sitl(fake_binary, tmp_path, monkeypatch, 
     types = set()
     while (m := log.recv_match()) is not None:
         types.add(m.get_type())
+    log.close()
     assert {"HEARTBEAT", "COMMAND_LONG", "COMMAND_ACK", "SYS_STATUS"} <= types
     assert _ports_free()                                  # SITL stopped, ports released

@@ -32,6 +32,7 @@ import struct
 from mavlink_bridge.sitl.heli_servos import (HeliActuators, RotorParams, VehicleParams,
                                              decode_ardupilot)
 from mavlink_bridge.sitl.sensors import GroundedPlant
+from mavlink_bridge.transport import bind_or_explain
 
 log = logging.getLogger("helivs.sitl.json")
 
@@ -199,12 +200,8 @@ class JsonPhysicsServer:
     def __init__(self, physics: ArduPilotJsonPhysics, host: str = "127.0.0.1", port: int = JSON_PORT):
         self.physics = physics
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            self.sock.bind((host, port))
-        except OSError as exc:
-            self.sock.close()
-            raise OSError(exc.errno, f"UDP port {host}:{port} for the JSON physics backend is busy "
-                                     f"({exc.strerror}): is another SITL physics backend running?") from None
+        bind_or_explain(self.sock, host, port, "UDP", "the JSON physics backend",
+                        "is another SITL physics backend running?")
         self.sock.setblocking(False)
         self.peer = None
         self.send_errors = 0

@@ -40,6 +40,7 @@ from mavlink_bridge.sitl.heli_servos import (HeliActuators, Px4HeliLayout, Rotor
                                              decode_px4)
 from mavlink_bridge.sitl.sensors import (GeoOrigin, GroundedPlant, MagneticField, body_from_ned,
                                          isa_pressure_pa, isa_temperature_c, ned_to_geodetic)
+from mavlink_bridge.transport import bind_or_explain
 
 log = logging.getLogger("helivs.sitl.px4")
 mav = dialect.load()
@@ -182,12 +183,7 @@ class Px4SimulatorServer:
         self.model = model
         self.listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self.listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            self.listener.bind((host, port))
-        except OSError as exc:
-            self.listener.close()
-            raise OSError(exc.errno, f"TCP port {host}:{port} for PX4's simulator link is busy "
-                                     f"({exc.strerror}): is another simulator running?") from None
+        bind_or_explain(self.listener, host, port, "TCP", "PX4's simulator link", "is another simulator running?")
         self.listener.listen(1)
         self.conn: socket.socket | None = None
         self.parser = mav.MAVLink(None, 1, 51)     # sim ids: system 1, component 51 (like Gazebo)

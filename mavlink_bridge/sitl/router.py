@@ -35,6 +35,7 @@ from pathlib import Path
 from pymavlink.dialects.v20 import ardupilotmega as apm
 
 from mavlink_bridge import codec
+from mavlink_bridge.transport import bind_or_explain
 
 log = logging.getLogger("helivs.sitl.router")
 hmav = codec.mav
@@ -109,11 +110,7 @@ class UdpPeer:
 
     def __init__(self, host: str, port: int, peer: tuple[str, int] | None = None):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            self.sock.bind((host, port))
-        except OSError as exc:
-            self.sock.close()
-            raise OSError(exc.errno, f"UDP port {host}:{port} is busy ({exc.strerror})") from None
+        bind_or_explain(self.sock, host, port, "UDP")
         self.sock.setblocking(False)
         self.peer = peer
 
