@@ -73,7 +73,7 @@ class UdpTransport(_Closing):
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         self.peer: tuple[str, int] | None = None
         if listen:
-            self.sock.bind((host, port))
+            bind_or_explain(self.sock, host, port, "UDP", "the MAVLink link")
         else:                      # bound by the first sendto; nothing can arrive before it
             self.peer = (socket.gethostbyname(host), port)
         self.listen = listen
