@@ -15,21 +15,21 @@ import json
 import math
 import os
 import time
-from pathlib import Path
 
 import numpy as np
 
 from controller import ControllerConfig, make_controller
 from controller import scenario_camera as sc
-from helivs.cosim import measurement_from_outputs
+from run_core.direct import measurement_from_outputs
+from run_core.scenario import camera_from_params
 
 
 def bench(variant: str, duration: float = 60.0, h: float = 0.002, fmu: str | None = None,
           estimate: str = "uniform_low") -> dict:
     """Fly ``variant`` for ``duration`` s; returns step-cost statistics (us) and the RTF."""
     import fmu_plant
-    fmu = fmu or str(fmu_plant.ensure_fmu(Path(__file__).resolve().parent.parent / "build"))
-    cam = sc.paper_camera()
+    fmu = fmu or str(fmu_plant.ensure_fmu())
+    cam = camera_from_params()
     cfg = ControllerConfig(variant=variant, theta0=sc.initial_theta(cam, estimate),
                            true_camera=cam if variant == "ibvs-calibrated" else None)
     ctrl = make_controller(cfg)

@@ -16,7 +16,6 @@ All ratios are measured in the same run.
 from __future__ import annotations
 
 import argparse
-import ctypes
 import math
 import sys
 import tempfile

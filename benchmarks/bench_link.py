@@ -23,8 +23,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from helivs.scenario import load_scenario  # noqa: E402
-from mavlink_bridge.launcher import run_cosim  # noqa: E402
+from mavlink_bridge.cosim import run_cosim  # noqa: E402
+from run_core.scenario import load_scenario  # noqa: E402
 
 STATE = ("x", "y", "z", "vx", "vy", "vz", "phi", "theta", "psi", "p", "q", "r", "img_u", "img_v")
 

@@ -7,17 +7,17 @@
 ``spec.task(variant, index)`` is the run's complete, reproducible description (scenario
 document + sampled values) from (seed, index) alone.
 """
-from .spec import CampaignError, CampaignSpec, Distribution, RunTask, Variant, build_campaign, load_campaign
+from .report import write_report
+from .runner import run_campaign, run_one
+from .spec import (
+           CampaignError,
+           CampaignSpec,
+           Distribution,
+           RunTask,
+           Variant,
+           build_campaign,
+           load_campaign,
+)
 
 __all__ = ["CampaignError", "CampaignSpec", "Distribution", "RunTask", "Variant", "build_campaign",
            "load_campaign", "run_campaign", "run_one", "write_report"]
-
-
-def __getattr__(name):  # the runner and the report import dask / matplotlib lazily
-    if name in ("run_campaign", "run_one"):
-        from . import runner
-        return getattr(runner, name)
-    if name == "write_report":
-        from .report import write_report
-        return write_report
-    raise AttributeError(name)

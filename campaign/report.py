@@ -314,7 +314,7 @@ def write_report(out_dir: str | Path, spec: CampaignSpec, figures: bool = True) 
         L += ["", f"Task wall time per run: mean {np.mean(walls):.2f} s, max {np.max(walls):.2f} s "
                   f"(sum {np.sum(walls):.0f} s of worker time)."]
     L += ["", "Any run is reproducible from (seed, index): `campaign.load_campaign(FILE).task(VARIANT, INDEX)` "
-              "gives its scenario document; `python -m campaign FILE --out DIR --only VARIANT/INDEX` reruns it."]
+              "gives its scenario document; `helivs campaign FILE --out DIR --only VARIANT/INDEX` reruns it."]
     path = out / "report.md"
     path.write_text("\n".join(L) + "\n")
     return path

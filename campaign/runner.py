@@ -29,6 +29,12 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+from fmu_plant import ensure_fmu
+from mavlink_bridge.cosim import run_cosim
+from run_core.jsonio import write_json
+from run_core.scenario import build_scenario
+
+from .report import write_report
 from .spec import CampaignError, CampaignSpec, RunTask
 from .store import COLUMNS, StoreError, open_store, rewrite_runs
 
@@ -44,7 +50,6 @@ _PLUGIN_NAME = "helivs-fmu"
 
 def _simulate(scenario, out_dir: Path, transport: str, fmu_path: str | None, keep: bool = False) -> dict:
     """One co-simulation on the given FMU, without figures (and without trajectory.csv unless kept)."""
-    from mavlink_bridge.launcher import run_cosim
 
     return run_cosim(scenario, out_dir, transport=transport, fmu_path=fmu_path, plots=False,
                      trajectory=keep)
@@ -82,7 +87,6 @@ def run_one(task: RunTask, fmu_path: str | None = None) -> dict:
     ``converged`` = the run completed without divergence and its final image error is below
     ``task.converged_px``.
     """
-    from helivs.scenario import build_scenario
 
     t0, c0 = time.perf_counter(), time.process_time()
     fmu = fmu_path or _WORKER_FMU
@@ -338,14 +342,8 @@ def columns_of(spec: CampaignSpec) -> list[str]:
     return list(COLUMNS) + [d.field for d in spec.params]
 
 
-def _write_json(path: Path, data: dict) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
-    tmp.replace(path)
-
-
 #: Packages whose code decides a run's result (fingerprinted in campaign.json per session).
-CODE_PACKAGES = ("fmu_plant", "controller", "helivs", "mavlink_bridge", "campaign")
+CODE_PACKAGES = ("fmu_plant", "controller", "run_core", "mavlink_bridge", "campaign")
 
 
 def code_fingerprint(fmu_data: bytes | None = None) -> str:
@@ -398,13 +396,13 @@ def prepare_out(spec: CampaignSpec, out: Path, resume: bool, fmu_data: bytes | N
             else:
                 info(msg)
     sessions.append({"started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "code": fp, "resume": resume})
-    _write_json(meta, {"digest": digest, "source": spec.source, "total_runs": spec.total_runs,
-                       "columns": columns_of(spec), "sessions": sessions, "spec": spec.canonical()})
+    write_json(meta, {"digest": digest, "source": spec.source, "total_runs": spec.total_runs,
+                       "columns": columns_of(spec), "sessions": sessions, "spec": spec.canonical()},
+               default=str)
 
 
 def fmu_bytes_of(fmu_path: str | Path | None) -> tuple[Path, bytes]:
     if fmu_path is None:
-        from fmu_plant import ensure_fmu
         fmu_path = ensure_fmu()
     p = Path(fmu_path).resolve()
     return p, p.read_bytes()
@@ -458,7 +456,6 @@ def run_campaign(spec: CampaignSpec, out_dir: str | Path, workers: int | None = 
         bar.close()
     rpath = None
     if report:
-        from .report import write_report
         rpath = write_report(out, spec)
     return CampaignOutcome(total=spec.total_runs, recorded=bar.done, ran=ran, skipped=len(done),
                            failed=bar.failed, converged=bar.converged, wall_s=time.monotonic() - t0,

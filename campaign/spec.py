@@ -48,11 +48,18 @@ from pathlib import Path
 
 import numpy as np
 
+from run_core.scenario import (
+    ScenarioError,
+    build_scenario,
+    camera_from_params,
+    resolve_path,
+)
+
 DIST_KINDS = ("uniform", "normal", "loguniform", "randint", "choice", "grid")
 _TOP_KEYS = {"name", "description", "scenario", "seed", "runs", "converged_px", "transport",
              "keep_runs", "retries", "base", "variant", "params"}
 TRANSPORTS = ("direct", "memory", "udp", "serial")
-#: Scenario sections a field may address (helivs.scenario) plus the campaign's virtual "camera".
+#: Scenario sections a field may address (run_core.scenario) plus the campaign's virtual "camera".
 SCENARIO_SECTIONS = {"run", "plant", "targets", "controller", "estimator", "robust", "estimate"}
 CAMERA_FIELDS = {"roll_deg", "pitch_deg", "yaw_deg"}
 _FIELD_RE = re.compile(r"^([a-z_]+)\.([A-Za-z_][A-Za-z0-9_]*)(?:\[(\d+)\])?$")
@@ -289,7 +296,6 @@ class CampaignSpec:
 
     def validate(self) -> None:
         """Build the scenario of the first run of every variant (fails fast on bad fields)."""
-        from helivs.scenario import ScenarioError, build_scenario
         for v in self.variants:
             t = self.task(v, 0)
             try:
@@ -350,10 +356,8 @@ def apply_fields(doc: dict, fields: dict) -> dict:
             sec[key] = list(sec[key])
             sec[key][idx] = value
     if cam:
-        from fmu_plant import PARAMETER_DEFAULTS
         plant = doc.setdefault("plant", {})
-        rc = np.array([[float(plant.get(f"Rc_{i}{j}", PARAMETER_DEFAULTS[f"Rc_{i}{j}"])) for j in (1, 2, 3)]
-                       for i in (1, 2, 3)])
+        rc = camera_from_params({k: float(v) for k, v in plant.items() if k.startswith("Rc_")}).Rc
         r = _rotation_zyx(*(math.radians(cam.get(k, 0.0)) for k in ("roll_deg", "pitch_deg", "yaw_deg")))
         rc = r @ rc
         for i in range(3):
@@ -378,7 +382,6 @@ def load_campaign(path: str | Path, runs: int | None = None, duration_s: float |
 def build_campaign(doc: dict, base_dir: str | Path = ".", source: str = "", runs: int | None = None,
                    duration_s: float | None = None, seed: int | None = None) -> CampaignSpec:
     """Build a :class:`CampaignSpec` from a parsed campaign document."""
-    from helivs.scenario import ScenarioError, resolve_path
 
     unknown = set(doc) - _TOP_KEYS
     if unknown:

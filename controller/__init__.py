@@ -5,8 +5,17 @@
 """
 from __future__ import annotations
 
-from .config import (VARIANTS, ControllerConfig, EstimatorOptions, Gains, RobustOptions,
-                     Targets, VehicleModel)
+from .config import (
+    VARIANTS,
+    ControllerConfig,
+    EstimatorOptions,
+    Gains,
+    RobustOptions,
+    Targets,
+    VehicleModel,
+)
+from .paper import PaperController
+from .robust import RobustController
 from .types import Command, Measurement
 
 __all__ = ["make_controller", "ControllerConfig", "EstimatorOptions", "Gains", "RobustOptions",
@@ -26,7 +35,5 @@ def make_controller(cfg: ControllerConfig):
     if cfg.variant != "ibvs-calibrated" and cfg.true_camera is not None:
         raise ValueError(f"variant {cfg.variant!r} must not be given the true camera")
     if cfg.variant == "robust":
-        from .robust import RobustController
         return RobustController(cfg)
-    from .paper import PaperController
     return PaperController(cfg)

@@ -17,7 +17,7 @@ The paper's 38-vector (eq. 7) is theta39 without n33 (index ``I_N33`` = 37), n33
 
 Every function below is *exactly linear* in theta39.  With n33 fixed to 1 the 38-parameter forms
 are therefore affine: ``f(theta39) = F[:, FREE38] @ theta38 + F[:, I_N33] * 1``.  This is the
-offset term that PAPER-NOTES.md warns about (confirmed here and in the tests): eqs. 33 and 35 as
+offset term that docs/model.md warns about (confirmed here and in the tests): eqs. 33 and 35 as
 printed (``Y1 theta``, ``W theta``) hold only with that offset when n33 is not estimated.
 """
 from __future__ import annotations

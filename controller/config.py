@@ -4,8 +4,8 @@ Units: SI (m, s, rad, N, N m), pixels for image quantities.  Defaults are the pa
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 import math
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -20,7 +20,7 @@ def _diag(*v):
 class VehicleModel:
     """Plant constants known to the controller (paper eqs. 1-4, Sec. IV).
 
-    m : kg; g : m/s^2; I : (3, 3) kg m^2; P : (3, 3) m (eq. 4, DESIGN.md reading
+    m : kg; g : m/s^2; I : (3, 3) kg m^2; P : (3, 3) m (eq. 4, docs/model.md reading
     [[l1, 0, -l3], [0, l1, 0], [0, 0, l2]]); c1 : N m / N and c2 : N m (main-rotor reaction
     torque linearised at hover, ``Q(u) = cQ u^1.5 + DQ``).
     """
@@ -87,7 +87,7 @@ class Gains:
 
 @dataclass
 class EstimatorOptions:
-    """Resolutions of what eq. 37 leaves open (PAPER-NOTES.md "Gaps").
+    """Resolutions of what eq. 37 leaves open (docs/model.md, "Estimator gaps and resolutions").
 
     n_params : 38 (paper, n33 = 1, affine forms) | 39 (all entries, exactly linear, scale free).
     lambda_mode : "scalar" (Lambda = lam * I) | "per_parameter" (Lambda^-1 = gamma *

@@ -3,7 +3,7 @@
 eq. 37:  theta' = -Lambda^-1 { -Y_p^T o + sum_j W_j^T K5 e_j + (dU1 + dU2) |o|^2 },
          o = [delta4; eps4],  Y_p^T = [Y1^T R^T, cos(phi) sec(theta) Y2^T].
 
-Resolutions (PAPER-NOTES.md "Gaps", EstimatorOptions):
+Resolutions (docs/model.md, "Estimator gaps and resolutions", EstimatorOptions):
 
 * All regressors are exactly linear in theta39 (camera_model).  With 38 parameters (n33 = 1)
   ``e_j = W_j[:, free] theta38 + W_j[:, n33]`` (affine offset, exact); the sum over images is

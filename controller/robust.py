@@ -48,6 +48,7 @@ import math
 
 import numpy as np
 
+from . import estimator as est
 from .backstepping import Chain, _mtv, _mv, rate_law, torque_law
 from .paper import PaperController
 from .types import Command, Measurement
@@ -63,7 +64,6 @@ class RobustController(PaperController):
         self.adapt = bool(cfg.robust.adapt)
         if self.adapt:
             from dataclasses import replace
-            from . import estimator as est
             self._set_Linv(est.lambda_inverse(replace(cfg.estimator, lambda_mode="per_parameter"),
                                               self._theta0_39[self._free]))
 

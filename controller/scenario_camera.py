@@ -5,14 +5,11 @@ controllers only ever receive theta0 (ControllerConfig.theta0), except "ibvs-cal
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-import math
+from dataclasses import dataclass
 
 import numpy as np
 
 from . import camera_model as cm
-
-_S = math.sqrt(0.5)
 
 
 @dataclass(frozen=True)
@@ -21,36 +18,22 @@ class Camera:
 
     a_u, a_v, u0, v0 : px.  Rc : (3, 3) body -> camera rotation, columns = camera axes in body
     axes (the paper's T_c rotation; symmetric here).  tc : (3,) camera centre in body axes, m.
-    feature : (3,) NED, m.
+    feature : (3,) NED, m.  No defaults here: the values live in the FMU's variable table
+    (fmu_plant/variables.py); ``run_core.scenario.camera_from_params`` builds a Camera from it.
     """
 
-    a_u: float = 871.0
-    a_v: float = 882.0
-    u0: float = 382.0
-    v0: float = 280.0
-    Rc: np.ndarray = field(default_factory=lambda: np.array(
-        [[-_S, 0.0, _S], [0.0, -1.0, 0.0], [_S, 0.0, _S]]))
-    tc: np.ndarray = field(default_factory=lambda: np.array([0.4, 0.0, 0.2]))
-    feature: np.ndarray = field(default_factory=lambda: np.array([50.0, -50.0, -10.0]))
+    a_u: float
+    a_v: float
+    u0: float
+    v0: float
+    Rc: np.ndarray
+    tc: np.ndarray
+    feature: np.ndarray
 
     def N(self, normalize: bool = True) -> np.ndarray:
         """Projection matrix (3, 4), n33 = 1 when ``normalize``."""
         return cm.projection_matrix(self.a_u, self.a_v, self.u0, self.v0, self.Rc, self.tc,
                                     normalize)
-
-
-def paper_camera() -> Camera:
-    """The camera and feature of the paper's Sec. IV (T_c third row read as (s, 0, s, 0.2))."""
-    return Camera()
-
-
-def camera_from_dict(d: dict) -> Camera:
-    """Camera from TOML-like values (keys as the Camera fields; Rc as 3 rows)."""
-    kw = dict(d)
-    for k in ("Rc", "tc", "feature"):
-        if k in kw:
-            kw[k] = np.asarray(kw[k], float)
-    return Camera(**kw)
 
 
 def theta_true(cam: Camera, n_params: int = 38) -> np.ndarray:

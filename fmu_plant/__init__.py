@@ -6,6 +6,7 @@
 """
 
 from .build import BuildError, build_fmu, ensure_fmu
+from .codegen import variables_markdown
 from .driver import FMUError, Plant, PlantState
 from .variables import INPUT_NAMES, OUTPUT_NAMES, PARAMETER_DEFAULTS, STATE_NAMES
 
@@ -20,4 +21,5 @@ __all__ = [
     "OUTPUT_NAMES",
     "PARAMETER_DEFAULTS",
     "STATE_NAMES",
+    "variables_markdown",
 ]

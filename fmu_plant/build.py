@@ -1,11 +1,13 @@
 """Build Helicopter.fmu: generate modelDescription.xml + variables_gen.h, compile, zip.
 
-``build_fmu(out_dir)`` always rebuilds; ``ensure_fmu(out_dir)`` rebuilds only when the FMU is
-missing or older than any input (C sources, variables table, this build code).
+``build_fmu(out_dir)`` always rebuilds; ``ensure_fmu()`` returns the FMU of the current sources
+from the user's cache (built there once per source digest); ``ensure_fmu(out_dir)`` rebuilds
+``out_dir/Helicopter.fmu`` only when it is missing or older than any input.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import subprocess
@@ -35,7 +37,7 @@ CFLAGS = [
     "-fno-fast-math",
 ]
 
-__all__ = ["build_fmu", "ensure_fmu", "fmi_headers_dir", "inputs_of_build", "BuildError"]
+__all__ = ["build_fmu", "ensure_fmu", "cache_dir", "sources_digest", "fmi_headers_dir", "inputs_of_build", "BuildError"]
 
 
 class BuildError(RuntimeError):
@@ -132,8 +134,38 @@ def build_fmu(out_dir: str | os.PathLike[str] = "build") -> Path:
     return fmu_path
 
 
-def ensure_fmu(out_dir: str | os.PathLike[str] = "build") -> Path:
-    """Return ``out_dir/Helicopter.fmu``, building it if missing or older than its sources."""
+#: Environment variable naming the cache folder (default ``$XDG_CACHE_HOME/helivs`` or
+#: ``~/.cache/helivs``).
+CACHE_ENV = "HELIVS_CACHE_DIR"
+
+
+def cache_dir() -> Path:
+    """The folder runs build their FMU into (``$HELIVS_CACHE_DIR``, else the XDG cache)."""
+    if os.environ.get(CACHE_ENV):
+        return Path(os.environ[CACHE_ENV]).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "helivs"
+
+
+def sources_digest() -> str:
+    """SHA-256 (hex) of every input of the build (names and contents) and the FMI headers used."""
+    h = hashlib.sha256()
+    for p in inputs_of_build() + [fmi_headers_dir() / "fmi2Functions.h"]:
+        h.update(p.name.encode() + b"\0" + p.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def ensure_fmu(out_dir: str | os.PathLike[str] | None = None) -> Path:
+    """The FMU of the current sources, built if needed; returns its path.
+
+    ``out_dir`` None (what every run uses): ``cache_dir()/fmu/<digest>/Helicopter.fmu``, keyed
+    by :func:`sources_digest`, so it is built once per version of the sources and never in the
+    current directory. With ``out_dir``: ``out_dir/Helicopter.fmu``, rebuilt when missing or
+    older than a source.
+    """
+    if out_dir is None:
+        fmu_path = cache_dir() / "fmu" / sources_digest()[:20] / FMU_NAME
+        return fmu_path if fmu_path.is_file() else build_fmu(fmu_path.parent)
     fmu_path = Path(out_dir).resolve() / FMU_NAME
     if fmu_path.is_file():
         t = fmu_path.stat().st_mtime

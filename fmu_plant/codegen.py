@@ -10,7 +10,7 @@ import hashlib
 import uuid
 from xml.sax.saxutils import escape, quoteattr
 
-from .variables import STATE_NAMES, UNITS, VARIABLES, Variable, by_name
+from .variables import STATE_NAMES, UNITS, VARIABLES, by_name
 
 MODEL_IDENTIFIER = "Helicopter"
 MODEL_NAME = "Helicopter"
@@ -234,7 +234,7 @@ def variables_markdown() -> str:
     L = [
         "# Helicopter.fmu variables",
         "",
-        "Generated from `fmu_plant/variables.py` (`python -m fmu_plant docs`); do not edit by hand.",
+        "Generated from `fmu_plant/variables.py` (`helivs fmu-docs`); do not edit by hand.",
         "Frames: NED inertial, FRD body, R maps body -> NED, Euler ZYX. SI units, pixels for images.",
         "Parameters are `fixed` (settable before `fmi2ExitInitializationMode` only); start values are the",
         "paper's Section IV values. Inputs and outputs are `continuous` Reals except `visible`",
@@ -254,7 +254,7 @@ def variables_markdown() -> str:
         "Notes",
         "",
         "- Eq. 4: `I w' = -w x I w - (c1 u + c2) e3 + P tau`, `P = [[l1, 0, -l3], [0, l1, 0], [0, 0, l2]]`,",
-        "  `tau = (u b1s, u a1s, T_T)` (DESIGN.md); c1, c2 linearise `Q(u) = cQ u^1.5 + DQ` at `u = m g`",
+        "  `tau = (u b1s, u a1s, T_T)` (docs/model.md); c1, c2 linearise `Q(u) = cQ u^1.5 + DQ` at `u = m g`",
         "  with cQ = 0.00445, DQ = 0.63 (their start values are computed from these).",
         "- Camera (eq. 5): `p_b = R^T (feat - pos)`, `p_c = Rc^T (p_b - tc)`, `depth = p_c,z`,",
         "  `img_u = a_u p_c,x / p_c,z + u0`, `img_v = a_v p_c,y / p_c,z + v0`. When `depth <= 0` the",

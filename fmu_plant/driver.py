@@ -11,7 +11,6 @@ Every non-OK status raises :class:`FMUError` carrying the messages the FMU logge
 from __future__ import annotations
 
 import atexit
-import ctypes
 import math
 import os
 import shutil
@@ -158,13 +157,13 @@ class Plant:
         unzipdir = _extract(self.fmu_path)
 
         # logger: keep the messages of the current call
+        from fmpy import calloc, free
         from fmpy.fmi2 import (
             fmi2CallbackAllocateMemoryTYPE,
             fmi2CallbackFreeMemoryTYPE,
             fmi2CallbackFunctions,
             fmi2CallbackLoggerTYPE,
         )
-        from fmpy import calloc, free
 
         def _logger(env, instance, status, category, message):  # noqa: ANN001
             text = message.decode("utf-8", "replace") if message else ""

@@ -2,13 +2,13 @@
 
 The build (:mod:`fmu_plant.build`) generates both ``modelDescription.xml`` and the C header
 ``variables_gen.h`` (value references, start values, names) from :data:`VARIABLES`, and
-``docs/fmu_variables.md`` is written from it too (``python -m fmu_plant docs``).
+``docs/fmu_variables.md`` is written from it too (``helivs fmu-docs``).
 
 Value references are assigned here once, in table order: all Real variables first (parameters,
 inputs, outputs, state derivatives), then the single Boolean output ``visible``. The C code only
 ever uses the generated ``VR_<name>`` macros, never literal numbers.
 
-Paper = ../shared/paper.md, eqs. 1-5; DESIGN.md documents the choices for P, tau, c1 and c2.
+Paper = the reference paper, eqs. 1-5; docs/model.md documents the choices for P, tau, c1 and c2.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ __all__ = [
     "by_name",
 ]
 
-# --- derived defaults (paper Section IV + DESIGN.md) ------------------------------------------
+# --- derived defaults (paper Section IV + docs/model.md) ------------------------------------------
 M = 4.5
 G = 9.81
 C_Q = 0.00445  # main-rotor reaction torque coefficient, Q(u) = C_Q u^1.5 + D_Q  [N m / N^1.5]
@@ -47,7 +47,7 @@ class Variable:
     variability: str  # fixed | continuous | discrete
     unit: str
     description: str
-    symbol: str  # symbol in the paper / DESIGN.md
+    symbol: str  # symbol in the paper / docs/model.md
     start: float | None = None
     type: str = "Real"  # Real | Boolean
     derivative_of: str | None = None  # for state derivatives: name of the state

@@ -1,4 +1,5 @@
 import sys
+
 from helivs.cli import main
 
 sys.exit(main())

@@ -164,7 +164,7 @@ def diagnostics_message(diag: dict | tuple, stamp: int):
 
 
 def diagnostics_from_message(msg) -> dict:
-    """IBVS_DIAGNOSTICS -> the diagnostics dict helivs.results.RunRecorder takes."""
+    """IBVS_DIAGNOSTICS -> the diagnostics dict run_core.results.RunRecorder takes."""
     return {"theta_hat_norm": msg.theta_hat_norm, "e_norm": msg.e_norm, "e1": tuple(msg.e1)}
 
 

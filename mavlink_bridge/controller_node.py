@@ -36,16 +36,16 @@ Exit status: 0 when the vehicle announces the end of the run (HEARTBEAT with MAV
 from __future__ import annotations
 
 import dataclasses
-import json
+import importlib
 import logging
 import math
 import os
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from mavlink_bridge import codec
+from run_core.jsonio import write_json
 
 log = logging.getLogger("helivs.controller")
 mav = codec.mav
@@ -249,10 +249,7 @@ class ControllerNode:
 
     def write_stats(self) -> None:
         """Write :meth:`stats` to ``cfg.stats_path`` (atomic rename)."""
-        path = Path(self.cfg.stats_path)
-        tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(self.stats(), indent=1, default=float))
-        tmp.replace(path)
+        write_json(self.cfg.stats_path, self.stats(), indent=1)
 
     def _request_intervals(self) -> None:
         interval = round(self.cfg.period_s * 1e6)
@@ -280,33 +277,7 @@ class ControllerNode:
         return status
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``helivs controller``: returns the exit status (module docstring)."""
-    from pathlib import Path
-    import importlib
-    from mavlink_bridge.options import controller_parser, open_link
-    args = controller_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
-    if args.config_stdin:
-        import pickle
-        ctrl_cfg, period_s = pickle.load(sys.stdin.buffer)
-    else:
-        from helivs.scenario import load_scenario
-        scenario = load_scenario(args.scenario)
-        ctrl_cfg, period_s = scenario.controller_cfg, scenario.period_s
-    module, _, func = args.factory.partition(":")
-    make_controller = getattr(importlib.import_module(module), func)
-    ctrl = make_controller(dataclasses.replace(ctrl_cfg, mode=args.mode))
-    cfg = ControllerNodeConfig(mode=args.mode, target=tuple(int(v) for v in args.target.split(",")),
-                               period_s=period_s, silence_timeout_s=args.silence_timeout,
-                               startup_timeout_s=args.startup_timeout, diagnostics=not args.no_diagnostics,
-                               max_gap_s=args.max_gap, stats_path=Path(args.stats) if args.stats else None)
-    with open_link(args, Path(args.tlog) if args.tlog else None) as link:
-        node = ControllerNode(link, ctrl, cfg)
-        status = node.run()
-    print(f"helivs controller: {node.message}", file=sys.stderr if status else sys.stdout)
-    return status
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+def load_factory(spec: str):
+    """The controller factory named ``"MODULE:FUNC"`` (the controller library is a plug-in)."""
+    module, _, func = spec.partition(":")
+    return getattr(importlib.import_module(module), func)

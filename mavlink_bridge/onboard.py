@@ -56,7 +56,26 @@ class FailsafeConfig:
     vertical_gain: float = 2.0
 
 
-class VehicleModel:
+@dataclass
+class FailsafeEpisode:
+    """One failsafe of a run: when and why it fired, what it holds, how it ended (times in s of
+    simulation time; ``descent_t_s`` / ``recovered_t_s`` None until that happens)."""
+
+    t_fire_s: float
+    cause: str
+    reason: str
+    psi_hold: float
+    last_setpoint_t_s: float | None
+    descent_t_s: float | None = None
+    recovered_t_s: float | None = None
+
+    def record(self) -> dict:
+        """The episode as summary.json lists it."""
+        return {"t_fire_s": self.t_fire_s, "cause": self.cause, "last_setpoint_t_s": self.last_setpoint_t_s,
+                "descent_t_s": self.descent_t_s, "recovered_t_s": self.recovered_t_s}
+
+
+class InverseDynamics:
     """Inverse rotational dynamics of eq. 4 for a vehicle of mass m [kg], gravity g [m/s^2],
     inertia (3, 3) [kg m^2], P (3, 3) [m], reaction-torque coefficients c1 [m], c2 [N m]."""
 
@@ -66,7 +85,7 @@ class VehicleModel:
         self.thrust_max_n = thrust_max_n
 
     @classmethod
-    def from_params(cls, p: dict[str, float], thrust_max_n: float) -> "VehicleModel":
+    def from_params(cls, p: dict[str, float], thrust_max_n: float) -> "InverseDynamics":
         """From FMU parameters (names m, g, Ixx, Iyy, Izz, l1, l2, l3, c1, c2)."""
         P = ((p["l1"], 0.0, -p["l3"]), (0.0, p["l1"], 0.0), (0.0, 0.0, p["l2"]))
         return cls(p["m"], p["g"], np.diag((p["Ixx"], p["Iyy"], p["Izz"])), P, p["c1"], p["c2"],
@@ -115,7 +134,7 @@ class HoverController:
 
     def __init__(self, cfg):
         v = cfg.vehicle
-        self.model = VehicleModel(v.m, v.g, v.I, v.P, v.c1, v.c2, thrust_max_n=1e3)
+        self.model = InverseDynamics(v.m, v.g, v.I, v.P, v.c1, v.c2, thrust_max_n=1e3)
         self.z_bar, self.psi_bar = cfg.targets.z_bar, cfg.targets.psi_bar
         self.law = FailsafeConfig()
 

@@ -24,7 +24,7 @@ zero-order hold over [t_k, t_k + h) and steps the FMU by h.
 
 Only setpoints of the configured mode, from the configured controller ids, targeting us, inside
 the declared limits and answering a published state are applied; everything else is counted in
-``summary.json: rejected_messages`` and ``rejections``. Records go through helivs.results.RunRecorder
+``summary.json: rejected_messages`` and ``rejections``. Records go through run_core.results.RunRecorder
 (trajectory.csv, summary.json, plots); every frame goes to DIR/link.tlog.
 """
 from __future__ import annotations
@@ -37,9 +37,14 @@ from pathlib import Path
 import numpy as np
 
 from controller.types import Command
+from fmu_plant import PARAMETER_DEFAULTS, FMUError, Plant, ensure_fmu
 from mavlink_bridge import codec
 from mavlink_bridge.link import Link
-from mavlink_bridge.onboard import FailsafeConfig, VehicleModel
+from mavlink_bridge.onboard import FailsafeConfig, FailsafeEpisode, InverseDynamics
+from mavlink_bridge.pacer import RealtimePacer
+from run_core.direct import divergence_reason, steps_per_second
+from run_core.results import RunRecorder
+from run_core.scenario import Scenario
 
 log = logging.getLogger("helivs.bridge")
 mav = codec.mav
@@ -123,7 +128,8 @@ class PlantNode:
         self.stale = 0
         self.foreign_heartbeats = 0
         self.h = 0.0                        # control period, s (set by run)
-        self.loop_start: float | None = None   # wall clock when step 0 began, s
+        self.pacer: RealtimePacer | None = None   # the run's schedule (set by run)
+        self.failsafe: FailsafeEpisode | None = None   # the failsafe being flown, if any
         #: optional () -> bool: False once the controller process/thread has exited (start-up only)
         self.peer_alive = None
         #: called after the final HEARTBEAT, before summary.json is written; returns extra entries
@@ -134,15 +140,13 @@ class PlantNode:
         self.on_loop_start = None
         #: what happened, in order: {"t_s", "event", ...} (failsafe fired / recovered / descent)
         self.events: list[dict] = []
-        self.episodes: list[dict] = []      # every failsafe episode (fs dicts)
+        self.episodes: list[FailsafeEpisode] = []   # every failsafe episode, in order
         self._blend: tuple | None = None    # (t_start, psi_hold) while blending back after recovery
         self._fresh = 0                     # consecutive new fresh setpoints during a failsafe
         self._fresh_stamp = -1
         self.ages: list[float] = []         # real time: age of the applied setpoint per step, s
         #: simulation time of the step being executed, s (None before the loop starts)
         self.t_now: float | None = None
-        self.step_starts: list[float] = []  # real time: wall clock of each step's start, s
-        self.slips: list[tuple[float, float]] = []   # (t [s], wall-clock slip [s]) (slip_after_s)
 
     # --- receiving -----------------------------------------------------------------------
     def service(self, timeout: float) -> None:
@@ -238,104 +242,30 @@ class PlantNode:
                              f"{self.cfg.startup_timeout_s:g} s of start")
 
     # --- the run -------------------------------------------------------------------------
-    def run(self, scenario, out_dir: str | Path, progress=None, *, fmu_path: str | Path | None = None,
+    def run(self, scenario: Scenario, out_dir: str | Path, progress=None, *, fmu_path: str | Path | None = None,
             plots: bool = True, trajectory: bool = True) -> dict:
         """Co-simulate ``scenario``; write results to ``out_dir``; return the summary.
 
         ``fmu_path`` (default ``fmu_plant.ensure_fmu()``), ``plots`` and ``trajectory`` as in
-        helivs.cosim.run_direct. In lockstep the row of step k is written while the controller computes step k + 1 (when
-        its IBVS_DIAGNOSTICS arrives), so recording overlaps the other process.
+        run_core.direct.run_direct. In lockstep the row of step k is written while the controller
+        computes step k + 1 (when its IBVS_DIAGNOSTICS arrives), so recording overlaps the other process.
         """
-        from fmu_plant import PARAMETER_DEFAULTS, FMUError, Plant, ensure_fmu
-        from helivs.cosim import divergence_reason
-        from helivs.results import RunRecorder
-
         for name in ("input_delay_s", "pixel_noise_px"):
             if getattr(scenario, name, 0.0):
                 raise ValueError(f"scenario.{name} is implemented by the direct transport only "
                                  f"(over MAVLink use `helivs hil --impair` for link delay)")
         cfg, h = self.cfg, scenario.period_s
-        self.h, lockstep = h, cfg.mode == "lockstep"
-        n_steps = int(round(scenario.duration_s / h))
-        vehicle = VehicleModel.from_params({**PARAMETER_DEFAULTS, **scenario.plant_params},
-                                           cfg.limits.thrust_max_n)
-        self._rec, self._progress, self._every = RunRecorder(out_dir, scenario.targets, trajectory=trajectory), progress, round(1 / h)
-        fs: dict | None = None
-        diverged, reason, lateness = False, "completed", []
+        self.h = h
+        self.pacer = RealtimePacer(h, cfg.speed, cfg.slip_after_s, self.service)
+        vehicle = InverseDynamics.from_params({**PARAMETER_DEFAULTS, **scenario.plant_params},
+                                              cfg.limits.thrust_max_n)
+        self._rec = RunRecorder(out_dir, scenario.targets, trajectory=trajectory)
+        self._progress, self._every = progress, steps_per_second(h)
+        diverged, reason = False, "completed"
         wall0 = time.perf_counter()
         try:
             with Plant(fmu_path or ensure_fmu(), scenario.plant_params) as plant:
-                y = plant.outputs()
-                bad = divergence_reason(y)
-                if bad is None:
-                    self.handshake(y)
-                self.loop_start = time.perf_counter()
-                if self.on_loop_start is not None:
-                    self.on_loop_start(self.loop_start)
-                speed = cfg.speed if not lockstep else 1.0
-                recover = cfg.recover and not lockstep
-                for k in range(n_steps + 1):
-                    t = k * h
-                    if bad:
-                        self._settle()
-                        self._record(t, y, None, None)
-                        diverged, reason = True, bad
-                        break
-                    if not lockstep:
-                        late = self._pace(self.loop_start + t / speed)
-                        lateness.append(late)
-                        self.step_starts.append(time.perf_counter())
-                        if cfg.slip_after_s is not None and late > cfg.slip_after_s / speed:
-                            self.loop_start += late      # do not race to catch up: slip the schedule
-                            self.slips.append((t, late))
-                    self.t_now = t
-                    if not lockstep:
-                        if (fs is None or recover) and k > 0:
-                            self.publish(y, t, heartbeat=k % self._every == 0)
-                    sp = None
-                    if fs is None:
-                        sp = self._choose(codec.stamp_usec(t), t)
-                        if sp is None:
-                            self._settle()
-                            fs = self._fire_failsafe(t, y)
-                    else:
-                        since = t - fs["t_fire_s"]
-                        if fs["descent_t_s"] is None and since >= cfg.failsafe.hold_s - 0.5 * h:
-                            fs["descent_t_s"] = t
-                            self._event(t, "failsafe_descent", detail=f"hover-hold over, descending at "
-                                        f"{cfg.failsafe.descent_rate_mps:g} m/s (latched)")
-                        elif recover and fs["descent_t_s"] is None:
-                            sp = self._recovered(t)
-                            if sp is not None:
-                                fs["recovered_t_s"] = t
-                                self._event(t, "failsafe_recovered", detail=(
-                                    f"{cfg.recover_setpoints} fresh setpoints in a row (newest of t = "
-                                    f"{sp.stamp_usec / 1e6:.3f} s); blending back over {cfg.resume_blend_s:g} s"))
-                                self._blend = (t, fs["psi_hold"])
-                                fs = None
-                    if fs is not None and t - fs["t_fire_s"] >= cfg.failsafe.duration_s - 0.5 * h:
-                        self._record(t, y, None, None)
-                        diverged, reason = True, fs["reason"]
-                        break
-                    if sp is not None and not lockstep:
-                        self.ages.append(t - sp.stamp_usec / 1e6)
-                    cmd = self._command(sp, fs, vehicle, y, t)
-                    if lockstep and sp is not None and sp.stamp_usec not in self.diags:
-                        self._pending = (t, y, cmd, sp.stamp_usec)
-                    else:
-                        self._record(t, y, cmd, None if sp is None else self.diags.get(sp.stamp_usec))
-                    if k == n_steps:
-                        break
-                    try:
-                        plant.set_inputs(cmd.u, *(float(v) for v in cmd.tau))
-                        plant.do_step(h)
-                    except FMUError as exc:
-                        diverged, reason = True, f"plant rejected the step: {exc}"
-                        break
-                    y = plant.outputs()
-                    bad = divergence_reason(y)
-                    if lockstep and fs is None and bad is None:
-                        self.publish(y, t + h, heartbeat=(k + 1) % self._every == 0)
+                diverged, reason = self._loop(plant, int(round(scenario.duration_s / h)), vehicle)
                 self._settle()
         except ControllerLost as exc:
             diverged, reason = True, str(exc)
@@ -350,16 +280,100 @@ class PlantNode:
             self._progress = None              # no callback (which may raise) while winding up
             self._flush()
             self._say_goodbye()
-            extra = self._extra(scenario, wall0, fs, lateness, h)
+            extra = self._extra(scenario, wall0)
             if self.extra_at_end is not None:
                 extra.update(self.extra_at_end())
             summary = self._rec.finish(diverged, reason, extra, plots=plots)
         log.info("run ended: %s", reason)
         return summary
 
-    def _command(self, sp, fs, vehicle: VehicleModel, y: dict, t: float) -> Command:
+    @property
+    def loop_start(self) -> float | None:
+        """Wall clock of simulation time 0, s (None before the loop starts; moves on a slip)."""
+        return None if self.pacer is None else self.pacer.start
+
+    def _loop(self, plant: Plant, n_steps: int, vehicle: InverseDynamics) -> tuple[bool, str]:
+        """Steps 0..n_steps; returns (diverged, reason)."""
+        cfg, h = self.cfg, self.h
+        lockstep = cfg.mode == "lockstep"
+        y = plant.outputs()
+        bad = divergence_reason(y)
+        if bad is None:
+            self.handshake(y)
+        self.pacer.begin()
+        if self.on_loop_start is not None:
+            self.on_loop_start(self.loop_start)
+        for k in range(n_steps + 1):
+            t = k * h
+            if bad:
+                self._settle()
+                self._record(t, y, None, None)
+                return True, bad
+            if not lockstep:
+                self.pacer.wait(t)
+            self.t_now = t
+            if not lockstep and (self.failsafe is None or self._recover) and k > 0:
+                self.publish(y, t, heartbeat=k % self._every == 0)
+            sp = self._setpoint_or_failsafe(t, y)
+            fs = self.failsafe
+            if fs is not None and t - fs.t_fire_s >= cfg.failsafe.duration_s - 0.5 * h:
+                self._record(t, y, None, None)
+                return True, fs.reason
+            if sp is not None and not lockstep:
+                self.ages.append(t - sp.stamp_usec / 1e6)
+            cmd = self._command(sp, vehicle, y, t)
+            if lockstep and sp is not None and sp.stamp_usec not in self.diags:
+                self._pending = (t, y, cmd, sp.stamp_usec)
+            else:
+                self._record(t, y, cmd, None if sp is None else self.diags.get(sp.stamp_usec))
+            if k == n_steps:
+                break
+            try:
+                plant.set_inputs(cmd.u, *(float(v) for v in cmd.tau))
+                plant.do_step(h)
+            except FMUError as exc:
+                return True, f"plant rejected the step: {exc}"
+            y = plant.outputs()
+            bad = divergence_reason(y)
+            if lockstep and self.failsafe is None and bad is None:
+                self.publish(y, t + h, heartbeat=(k + 1) % self._every == 0)
+        return False, "completed"
+
+    @property
+    def _recover(self) -> bool:
+        return self.cfg.recover and self.cfg.mode != "lockstep"
+
+    def _setpoint_or_failsafe(self, t: float, y: dict) -> codec.Setpoint | None:
+        """The setpoint to apply at ``t``, or None while in the failsafe (firing it when the
+        setpoint is missing; moving it to the descent or ending it by recovery)."""
+        fs, cfg = self.failsafe, self.cfg
+        if fs is None:
+            sp = self._choose(codec.stamp_usec(t), t)
+            if sp is None:
+                self._settle()
+                self._fire_failsafe(t, y)
+            return sp
+        if fs.descent_t_s is None and t - fs.t_fire_s >= cfg.failsafe.hold_s - 0.5 * self.h:
+            fs.descent_t_s = t
+            self._event(t, "failsafe_descent", detail=f"hover-hold over, descending at "
+                        f"{cfg.failsafe.descent_rate_mps:g} m/s (latched)")
+            return None
+        if self._recover and fs.descent_t_s is None:
+            sp = self._recovered(t)
+            if sp is not None:
+                fs.recovered_t_s = t
+                self._event(t, "failsafe_recovered", detail=(
+                    f"{cfg.recover_setpoints} fresh setpoints in a row (newest of t = "
+                    f"{sp.stamp_usec / 1e6:.3f} s); blending back over {cfg.resume_blend_s:g} s"))
+                self._blend = (t, fs.psi_hold)
+                self.failsafe = None
+            return sp
+        return None
+
+    def _command(self, sp, vehicle: InverseDynamics, y: dict, t: float) -> Command:
+        fs = self.failsafe
         if fs is not None:
-            u, tau = vehicle.failsafe(self.cfg.failsafe, t - fs["t_fire_s"], fs["psi_hold"], y)
+            u, tau = vehicle.failsafe(self.cfg.failsafe, t - fs.t_fire_s, fs.psi_hold, y)
             return Command(u, tau, np.full(3, np.nan))
         if sp.tau is not None:
             cmd = Command(sp.u, sp.tau, np.full(3, np.nan))
@@ -404,13 +418,7 @@ class PlantNode:
             return None
         return sp
 
-    def _pace(self, deadline: float) -> float:
-        """Serve the link until wall time ``deadline``; return the lateness, s."""
-        while (left := deadline - time.perf_counter()) > 0:
-            self.service(left)
-        return -left
-
-    def _fire_failsafe(self, t: float, y: dict) -> dict:
+    def _fire_failsafe(self, t: float, y: dict) -> FailsafeEpisode:
         last = None if self.latest is None else self.latest.stamp_usec / 1e6
         if self.cfg.mode == "lockstep":
             cause = f"no setpoint for the state of t = {t:.3f} s within {self.cfg.timeout():g} s (wall clock)"
@@ -420,8 +428,8 @@ class PlantNode:
                     t, cause, self.cfg.failsafe.hold_s, self.cfg.failsafe.descent_rate_mps)
         reason = (f"controller link lost: {cause}; failsafe (level hover-hold, then descent) flown "
                   f"for {self.cfg.failsafe.duration_s:g} s")
-        fs = {"t_fire_s": t, "cause": cause, "reason": reason, "psi_hold": y["psi"],
-              "last_setpoint_t_s": last, "descent_t_s": None, "recovered_t_s": None}
+        fs = FailsafeEpisode(t_fire_s=t, cause=cause, reason=reason, psi_hold=y["psi"], last_setpoint_t_s=last)
+        self.failsafe = fs
         self._blend = None
         self._fresh, self._fresh_stamp = 0, -1 if self.latest is None else self.latest.stamp_usec
         self.episodes.append(fs)
@@ -435,7 +443,7 @@ class PlantNode:
         except OSError:
             pass
 
-    def _extra(self, scenario, wall0: float, fs: dict | None, lateness: list, h: float) -> dict:
+    def _extra(self, scenario: Scenario, wall0: float) -> dict:
         rt = np.asarray(self.round_trips) * 1e6
         extra = {
             "transport": "mavlink", "mode": self.cfg.mode, "controller_mode": self.cfg.controller_mode,
@@ -447,37 +455,19 @@ class PlantNode:
             "stale_setpoints": self.stale, "foreign_heartbeats": self.foreign_heartbeats,
             "round_trip_us": ({"median": float(np.median(rt)), "p99": float(np.percentile(rt, 99)),
                                "n": int(rt.size)} if rt.size else None),
-            "failsafe": self._failsafe_summary(fs),
+            "failsafe": self._failsafe_summary(),
         }
         if self.episodes:
-            extra["failsafe_episodes"] = [self._episode(e) for e in self.episodes]
+            extra["failsafe_episodes"] = [e.record() for e in self.episodes]
         if self.events:
             extra["events"] = list(self.events)
         if self.ages:
             age = np.asarray(self.ages) * 1e3
             extra["setpoint_age_ms"] = {"median": float(np.median(age)), "p99": float(np.percentile(age, 99)),
                                         "max": float(age.max()), "mean": float(age.mean()), "n": int(age.size)}
-        if lateness:
-            speed = self.cfg.speed
-            late = np.asarray(lateness) * 1e6
-            starts = np.asarray(self.step_starts)
-            span_s = starts[-1] - starts[0]     # first to last step start
-            jit = np.diff(starts) * 1e6 - h / speed * 1e6   # step interval minus its nominal h / speed, us
-            extra["realtime"] = {
-                "speed": speed,
-                "achieved_rate_hz": (len(late) - 1) / span_s if len(late) > 1 else None,
-                "achieved_speed": (len(late) - 1) * h / span_s if len(late) > 1 else None,
-                "lateness_us": {"median": float(np.median(late)), "p99": float(np.percentile(late, 99)),
-                                "max": float(late.max())},
-                "interval_jitter_us": ({"std": float(jit.std()), "p50_abs": float(np.median(np.abs(jit))),
-                                        "p99_abs": float(np.percentile(np.abs(jit), 99)),
-                                        "max_abs": float(np.abs(jit).max())} if jit.size else None),
-                "overruns": int((late > h / speed * 1e6).sum()),
-                "slips": len(self.slips), "slipped_wall_s": float(sum(s for _, s in self.slips)),
-                "largest_slip": (None if not self.slips else
-                                 {"t_s": max(self.slips, key=lambda x: x[1])[0],
-                                  "wall_s": max(s for _, s in self.slips)}),
-            }
+        realtime = self.pacer.stats() if self.pacer is not None else None
+        if realtime is not None:
+            extra["realtime"] = realtime
         return extra
 
     # --- failsafe episodes ---------------------------------------------------------------
@@ -485,18 +475,14 @@ class PlantNode:
         self.events.append({"t_s": round(t, 6), "event": name, **info})
         log.warning("t = %.3f s: %s %s", t, name, info.get("detail", ""))
 
-    @staticmethod
-    def _episode(fs: dict) -> dict:
-        return {k: fs[k] for k in ("t_fire_s", "cause", "last_setpoint_t_s", "descent_t_s", "recovered_t_s")}
-
-    def _failsafe_summary(self, fs: dict | None) -> dict | None:
+    def _failsafe_summary(self) -> dict | None:
         """The episode that ended the run, else the last one (recovered), else None."""
-        last = fs if fs is not None else (self.episodes[-1] if self.episodes else None)
+        last = self.failsafe if self.failsafe is not None else (self.episodes[-1] if self.episodes else None)
         if last is None:
             return None
-        out = {k: last[k] for k in ("t_fire_s", "cause", "last_setpoint_t_s")}
-        if self.cfg.recover:
-            out.update(descent_t_s=last["descent_t_s"], recovered_t_s=last["recovered_t_s"])
+        out = last.record()
+        if not self.cfg.recover:
+            del out["descent_t_s"], out["recovered_t_s"]
         return out
 
     def _recovered(self, t: float) -> codec.Setpoint | None:
@@ -513,26 +499,3 @@ class PlantNode:
             self._fresh = 0
             return sp
         return None
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``helivs bridge``: run one co-simulation as the plant side; exit 0 when it completed."""
-    import json
-    from helivs.scenario import load_scenario
-    from mavlink_bridge.options import open_link, plant_parser
-    args = plant_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
-    scenario = load_scenario(args.scenario, duration_s=args.duration)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    cfg = PlantNodeConfig(mode=args.mode, controller_mode=args.controller_mode,
-                          controller_ids=tuple(int(v) for v in args.controller_ids.split(",")),
-                          setpoint_timeout_s=args.setpoint_timeout, startup_timeout_s=args.startup_timeout)
-    with open_link(args, out / "link.tlog") as link:
-        summary = PlantNode(link, cfg).run(scenario, out)
-    print(json.dumps(summary, indent=2))
-    return 1 if summary["diverged"] else 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

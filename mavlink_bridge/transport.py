@@ -18,7 +18,6 @@ import time
 from typing import Protocol
 
 
-
 def bind_or_explain(sock: socket.socket, host: str, port: int, kind: str, purpose: str = "",
                     hint: str = "") -> None:
     """Bind ``sock`` to (host, port); if that fails, close it and raise an OSError naming the port.

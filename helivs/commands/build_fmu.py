@@ -1,0 +1,39 @@
+"""``helivs build-fmu``: compile the plant FMU; ``helivs fmu-docs``: regenerate its variable table."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from fmu_plant import BuildError, build_fmu, variables_markdown
+
+
+def add_parser(sub) -> None:
+    b = sub.add_parser("build-fmu", help="compile the C plant and write Helicopter.fmu",
+                       description="Compile fmu_plant/src with the system C compiler into DIR/Helicopter.fmu "
+                                   "(FMI 2.0 CS + ME) and print its path. Runs build it on demand into "
+                                   "the FMU cache (see docs/INTERFACES.md); this command builds a copy "
+                                   "where you want it.")
+    b.add_argument("--out", default="build", metavar="DIR", help="output folder (default: build)")
+    b.set_defaults(func=_build)
+    d = sub.add_parser("fmu-docs", help="write the FMU variable table (markdown) generated from variables.py",
+                       description="Regenerate docs/fmu_variables.md from fmu_plant/variables.py.")
+    d.add_argument("--out", default="docs/fmu_variables.md", metavar="FILE", help="default: %(default)s")
+    d.set_defaults(func=_docs)
+
+
+def _build(args: argparse.Namespace) -> int:
+    try:
+        print(build_fmu(args.out))
+    except BuildError as exc:
+        print(f"helivs build-fmu: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _docs(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(variables_markdown())
+    print(out)
+    return 0

@@ -1,0 +1,56 @@
+"""Pieces shared by the subcommands: link options, the progress line, logging, id pairs."""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from mavlink_bridge.link import KEY_ENV, Link, LinkConfig, load_key
+from mavlink_bridge.transport import open_transport
+
+LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s: %(message)s"
+
+
+def setup_logging(level: int = logging.INFO) -> None:
+    """Log to stderr with the project's format (once per process)."""
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=level, format=LOG_FORMAT)
+
+
+def progress_line(t: float, err: float) -> None:
+    """The one-line progress display of long runs (stderr)."""
+    print(f"\r  t = {t:7.2f} s   |dy| = {err:9.3f} px", end="", file=sys.stderr, flush=True)
+
+
+def id_pair(text: str) -> tuple[int, int]:
+    """``"SYS,COMP"`` -> (sys, comp) (argparse type)."""
+    try:
+        a, b = (int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: write SYS,COMP (two integers)") from None
+    return a, b
+
+
+def add_link_options(p: argparse.ArgumentParser, sysid: int, compid: int) -> None:
+    """Add --sysid, --compid, --signing-key-file, --signing-key-env to ``p``."""
+    p.add_argument("--sysid", type=int, default=sysid, help="our MAVLink system id (default: %(default)s)")
+    p.add_argument("--compid", type=int, default=compid, help="our component id (default: %(default)s)")
+    add_signing_options(p)
+
+
+def add_signing_options(p: argparse.ArgumentParser) -> None:
+    """Add --signing-key-file and --signing-key-env to ``p``."""
+    p.add_argument("--signing-key-file", metavar="PATH",
+                   help="turn MAVLink 2 signing on with this 32-byte key (raw or 64 hex digits)")
+    p.add_argument("--signing-key-env", metavar="VAR", nargs="?", const=KEY_ENV,
+                   help=f"turn signing on with the key (64 hex digits) in env variable VAR "
+                        f"(default VAR: {KEY_ENV})")
+
+
+def open_link(args: argparse.Namespace, tlog: Path | None) -> Link:
+    """Open ``args.connect`` as a Link with the ids and signing of ``args``; truncates ``tlog``."""
+    key = load_key(args.signing_key_file, args.signing_key_env)
+    if tlog is not None:
+        tlog.unlink(missing_ok=True)
+    return Link(open_transport(args.connect), LinkConfig(args.sysid, args.compid, key, tlog=tlog))

@@ -1,0 +1,57 @@
+"""``helivs run``: one co-simulation of a scenario on a chosen transport."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from fmu_plant import FMUError
+from mavlink_bridge.cosim import run_cosim
+from run_core.scenario import ScenarioError, load_scenario
+
+from .common import progress_line
+
+DEFAULT_SCENARIO = "paper"
+
+
+def add_parser(sub) -> None:
+    r = sub.add_parser("run", help="co-simulate a scenario (default: the paper's, over UDP, lockstep)",
+                       description="Run SCENARIO (a TOML file or a name in scenarios/; default: paper). "
+                                   "Writes summary.json, trajectory.csv and PNG figures to --out.")
+    r.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO, help="scenario TOML or name (default: paper)")
+    r.add_argument("--transport", choices=("udp", "serial", "memory", "direct"), default="udp",
+                   help="direct = one process, no MAVLink; others = controller in its own process (memory: "
+                        "same process, MAVLink codec, for tests) (default: udp)")
+    r.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep", help="default: lockstep")
+    r.add_argument("--controller-mode", choices=("torque", "rate"), default="torque",
+                   help="thrust+torque setpoints (paper) or body rates+thrust (autopilot style)")
+    r.add_argument("--out", metavar="DIR", help="result folder (default: runs/<scenario name>)")
+    r.add_argument("--duration", type=float, metavar="S", help="override the scenario duration, s")
+    r.add_argument("-q", "--quiet", action="store_true", help="no progress line")
+    r.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    try:
+        scenario = load_scenario(args.scenario, duration_s=args.duration)
+    except ScenarioError as exc:
+        print(f"helivs run: {exc}", file=sys.stderr)
+        return 2
+    if args.transport == "direct" and args.controller_mode == "rate":
+        print("helivs run: rate mode needs the plant node's body-rate loop (an autopilot's job); "
+              "use a MAVLink transport (udp, serial, memory)", file=sys.stderr)
+        return 2
+    out = Path(args.out or f"runs/{scenario.name}")
+    progress = None if args.quiet else progress_line
+    try:
+        summary = run_cosim(scenario, out, transport=args.transport, mode=args.mode,
+                            controller_mode=args.controller_mode, progress=progress)
+    except FMUError as exc:
+        print(f"\nhelivs run: the plant refused the scenario: {exc} (summary in {out}/)", file=sys.stderr)
+        return 2
+    if progress:
+        print(file=sys.stderr)
+    print(json.dumps(summary, indent=2))
+    print(f"results in {out}/", file=sys.stderr)
+    return 1 if summary.get("diverged") else 0

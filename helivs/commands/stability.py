@@ -1,0 +1,86 @@
+"""``helivs stability``: linearised stability analysis of a scenario's loop (python-control)."""
+from __future__ import annotations
+
+import argparse
+import sys
+import textwrap
+from pathlib import Path
+
+from run_core.jsonio import write_json
+from run_core.scenario import load_scenario
+from stability import analyse, nonlinear_cross_check, summary_text, write_plots
+
+
+def _parse_estimate(text: str):
+    if text in ("scenario", "true"):
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError("estimate must be 'scenario', 'true' or a factor "
+                                         "(e.g. 0.7 = 30 %% low)") from None
+
+
+def add_parser(sub) -> None:
+    desc = textwrap.fill(
+        "Linearised stability analysis of a scenario's visual-servo loop (python-control). "
+        "Finds the hover equilibrium (feature at y_d, height and yaw held), linearises the "
+        "plant from the FMU's Model Exchange interface (checked against an analytic Jacobian) "
+        "and the controller with theta-hat frozen, and reports the closed-loop eigenvalues "
+        "(continuous and sampled at the scenario period), loop margins at the plant input, the "
+        "delay margin and the K1 gain margin.  Then, unless --no-cross-check, flies the "
+        "nonlinear FMU loop to check the predictions (slowest-mode decay rate; input delay and "
+        "K1 below/above their margins).", 90)
+    p = sub.add_parser(
+        "stability", help="linearised stability checks (python-control)",
+        formatter_class=argparse.RawDescriptionHelpFormatter, description=desc,
+        epilog="examples:\n"
+               "  helivs stability                         # paper scenario, its estimate\n"
+               "  helivs stability paper-true --json s.json --plots figs/\n"
+               "  helivs stability paper --estimate 1.3 --no-cross-check\n\n"
+               "Exit status: 0 if the sampled closed loop is stable and every cross-check\n"
+               "agrees, 1 otherwise, 2 on errors.  See docs/stability.md.")
+    p.add_argument("scenario", nargs="?", default="paper",
+                   help="scenario TOML file or name in scenarios/ (default: paper)")
+    p.add_argument("--json", metavar="FILE", help="write the results as JSON to FILE")
+    p.add_argument("--plots", metavar="DIR", help="write PNG figures to DIR")
+    p.add_argument("--estimate", type=_parse_estimate, default="scenario", metavar="EST",
+                   help="theta-hat the controller is frozen at: 'scenario' (its initial "
+                        "estimate, default), 'true', or a factor on the true parameters "
+                        "(e.g. 0.7)")
+    p.add_argument("--no-cross-check", action="store_true",
+                   help="skip the nonlinear co-simulation checks (about 5 runs)")
+    p.add_argument("--cross-check-duration", type=float, default=30.0, metavar="S",
+                   help="simulated time of each cross-check run, s (default 30)")
+    p.add_argument("--runs-dir", metavar="DIR",
+                   help="keep the cross-check runs (trajectory.csv, summary.json) in DIR")
+    p.add_argument("--no-verify-delay", action="store_true",
+                   help="skip the confirmation of the sampled delay margin by the exact "
+                        "delayed loop (saves a few seconds)")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    """Exit 0 if the sampled loop is stable and every cross-check agrees, 1 otherwise, 2 on errors."""
+    try:
+        scenario = load_scenario(args.scenario)
+        rep = analyse(scenario, args.estimate, verify_delay=not args.no_verify_delay)
+        if not args.no_cross_check:
+            if rep.stable:
+                nonlinear_cross_check(rep, args.cross_check_duration, out_dir=args.runs_dir)
+            else:
+                rep.cross_check = {"ran": False, "why": "the linearised loop is unstable: the "
+                                   "margins are not defined"}
+        files = write_plots(rep, args.plots) if args.plots else []
+    except Exception as exc:  # noqa: BLE001 - report and exit 2
+        print(f"helivs stability: error: {exc}", file=sys.stderr)
+        return 2
+    print(summary_text(rep))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        write_json(args.json, rep.to_json())
+        print(f"JSON written to {args.json}")
+    for f in files:
+        print(f"figure {f}")
+    ok = rep.stable and rep.cross_check.get("all_agree", True)
+    return 0 if ok else 1

@@ -1,0 +1,172 @@
+"""The direct co-simulation loop: FMU and controller stepped in one process (no MAVLink).
+
+One control period h: read the plant outputs at t_k, give the controller the measurement, apply
+its command as a zero-order hold over [t_k, t_k + h), step the FMU by h. Time is t_k = k h
+(integer step count, no accumulated floating-point drift).
+
+``scenario.input_delay_s`` adds a pure transport delay of d = round(delay / h) periods: the
+command computed at t_k is applied over [t_{k+d}, t_{k+d+1}); until the first one arrives the
+plant holds the first command (as a link that is late, not one that sends zeros).
+"""
+from __future__ import annotations
+
+import collections
+import dataclasses
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from controller import make_controller
+from controller.types import Command, Measurement
+from fmu_plant import FMUError, Plant, ensure_fmu
+from run_core.results import RunRecorder
+
+#: Attitude beyond which a run is declared diverged (rad): the backstepping needs |phi|, |theta| < pi/2.
+ATTITUDE_LIMIT_RAD = math.radians(60.0)
+
+
+def measurement_from_outputs(outputs: dict, t: float) -> Measurement:
+    """Map FMU outputs (docs/fmu_variables.md) to what the controller measures.
+
+    Parameters
+    ----------
+    outputs : dict
+        FMU output name -> value.
+    t : float
+        Time stamp of the outputs, s.
+    """
+    o = outputs
+    return Measurement(
+        t=t,
+        pos_ned=np.array((o["x"], o["y"], o["z"])),
+        vel_ned=np.array((o["vx"], o["vy"], o["vz"])),
+        euler=np.array((o["phi"], o["theta"], o["psi"])),
+        rates_body=np.array((o["p"], o["q"], o["r"])),
+        pixel=np.array((o["img_u"], o["img_v"])) if o["visible"] > 0.5 else None,
+    )
+
+
+def steps_per_second(period_s: float) -> int:
+    """Control periods in one simulated second, at least 1: the divisor of the once-a-second
+    events of a run loop (progress line; the plant node's lockstep heartbeat)."""
+    return max(1, int(round(1.0 / period_s)))
+
+
+def divergence_reason(outputs: dict) -> str | None:
+    """Return why the plant state counts as diverged, or None when it is fine."""
+    for name in ("x", "y", "z", "vx", "vy", "vz", "phi", "theta", "psi", "p", "q", "r"):
+        if not math.isfinite(outputs[name]):
+            return f"non-finite state: {name}"
+    if abs(outputs["phi"]) > ATTITUDE_LIMIT_RAD or abs(outputs["theta"]) > ATTITUDE_LIMIT_RAD:
+        return "attitude beyond limits (|phi| or |theta| > 60 deg)"
+    if outputs["visible"] < 0.5:
+        return "feature lost from view"
+    return None
+
+
+class PixelNoise:
+    """Zero-mean Gaussian pixel noise on the measured feature (the camera's), seeded.
+
+    Parameters
+    ----------
+    sigma : float
+        Standard deviation per pixel coordinate, px (0 = no noise: the measurement is untouched).
+    seed : int
+        Seed of ``numpy.random.default_rng``; the same seed gives the same noise sequence.
+    """
+
+    def __init__(self, sigma: float, seed: int = 0):
+        self.sigma = float(sigma)
+        self._rng = np.random.default_rng(seed)
+
+    def apply(self, meas: Measurement) -> Measurement:
+        """The measurement with noise added to its pixel (unchanged if not visible or sigma = 0)."""
+        if self.sigma == 0.0 or meas.pixel is None:
+            return meas
+        return dataclasses.replace(meas, pixel=meas.pixel + self._rng.normal(0.0, self.sigma, 2))
+
+
+def command_problem(cmd: Command) -> str | None:
+    """Return why a command must not be applied (non-finite values), or None."""
+    values = (cmd.u, *cmd.tau)
+    if not all(math.isfinite(v) for v in values):
+        return "controller produced a non-finite command"
+    return None
+
+
+def run_direct(scenario, out_dir: str | Path, progress=None, *, fmu_path: str | Path | None = None,
+               plots: bool = True, trajectory: bool = True) -> dict:
+    """Run ``scenario`` with the direct transport; write results to ``out_dir``.
+
+    Parameters
+    ----------
+    scenario : run_core.scenario.Scenario
+    out_dir : path
+    progress : callable(t, image_error_px) or None
+        Called about once per simulated second.
+    fmu_path : path, optional
+        The FMU to run (default: ``fmu_plant.ensure_fmu()``, built if missing or stale).
+    plots, trajectory : bool
+        Write the PNG figures / trajectory.csv (summary.json is always written).
+
+    Returns
+    -------
+    dict
+        The summary written to ``out_dir/summary.json``.
+    """
+
+    fmu = Path(fmu_path) if fmu_path is not None else ensure_fmu()
+    h = scenario.period_s
+    n_steps = int(round(scenario.duration_s / h))
+    rec = RunRecorder(out_dir, scenario.targets, trajectory=trajectory)
+    noise = PixelNoise(scenario.pixel_noise_px, scenario.pixel_noise_seed)
+    ctrl = make_controller(scenario.controller_cfg)
+    diverged, reason = False, "completed"
+    wall0 = time.perf_counter()
+    every = steps_per_second(h)
+    delay_steps = int(round(scenario.input_delay_s / h))
+    pending: collections.deque = collections.deque()
+    failure: BaseException | None = None
+    try:
+        with Plant(fmu, scenario.plant_params) as plant:
+            for k in range(n_steps + 1):
+                t = k * h
+                y = plant.outputs()
+                bad = divergence_reason(y)
+                cmd = applied = None
+                if bad is None:
+                    cmd = ctrl.step(t, noise.apply(measurement_from_outputs(y, t)))
+                    bad = command_problem(cmd)
+                if bad is None:
+                    if not pending:
+                        pending.extend([cmd] * delay_steps)
+                    pending.append(cmd)
+                    applied = pending.popleft()
+                err = rec.record(t, y, applied, ctrl.trace() if cmd is not None else None)
+                if progress is not None and k % every == 0:
+                    progress(t, err)
+                if bad:
+                    diverged, reason = True, bad
+                    break
+                if k == n_steps:
+                    break
+                plant.set_inputs(applied.u, *applied.tau)
+                try:
+                    plant.do_step(h)
+                except FMUError as exc:
+                    diverged, reason = True, f"plant rejected the step: {exc}"
+                    break
+    except FMUError as exc:       # e.g. a parameter the FMU refuses (m <= 0): a bad scenario, not an outcome
+        diverged, reason, failure = True, f"plant refused the scenario: {exc}", exc
+    except BaseException as exc:  # noqa: BLE001 - record, write what we have, then re-raise
+        diverged, reason, failure = True, f"internal error: {exc!r}", exc
+    finally:
+        rec.close()
+    extra = {"transport": "direct", "input_delay_s": delay_steps * h, "pixel_noise_px": noise.sigma, "wall_time_s": time.perf_counter() - wall0,
+             "scenario": scenario.name, "controller_variant": scenario.controller_cfg.variant}
+    summary = rec.finish(diverged, reason, extra, plots=plots)
+    if failure is not None:
+        raise failure
+    return summary

@@ -1,0 +1,78 @@
+"""PNG figures reproducing the paper's Fig. 2a/2b and Fig. 3a/3b from a trajectory."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def write_figures(rows: np.ndarray, columns: tuple[str, ...], targets, out_dir: Path) -> list[Path]:
+    """Write fig2a_position.png, fig2b_euler.png, fig3a_image_error.png, fig3b_projection_error.png.
+
+    Parameters
+    ----------
+    rows : ndarray, shape (n, len(columns))
+        Trajectory rows as written to trajectory.csv.
+    columns : tuple of str
+        Column names of ``rows``.
+    targets : run_core.results.Targets
+        Desired pixel, used for the image errors.
+    out_dir : Path
+        Destination folder.
+    """
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    c = {name: rows[:, i] for i, name in enumerate(columns)}
+    t = c["t"]
+    paths = []
+
+    def save(fig, name):
+        p = out_dir / name
+        fig.tight_layout()
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(p)
+
+    fig, ax = plt.subplots(3, 1, sharex=True, figsize=(7, 6))
+    for a, name in zip(ax, ("x", "y", "z")):
+        a.plot(t, c[name])
+        a.set_ylabel(f"{name} (NED) [m]")
+        a.grid(True)
+    ax[-1].set_xlabel("time [s]")
+    fig.suptitle("Fig. 2a: position of the helicopter")
+    save(fig, "fig2a_position.png")
+
+    fig, ax = plt.subplots(3, 1, sharex=True, figsize=(7, 6))
+    for a, name, label in zip(ax, ("phi", "theta", "psi"), ("roll phi", "pitch theta", "yaw psi")):
+        a.plot(t, np.degrees(c[name]))
+        a.set_ylabel(f"{label} [deg]")
+        a.grid(True)
+    ax[-1].set_xlabel("time [s]")
+    fig.suptitle("Fig. 2b: Euler angles (ZYX)")
+    save(fig, "fig2b_euler.png")
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(t, c["img_u"] - targets.y_d[0], label="u - u_d")
+    ax.plot(t, c["img_v"] - targets.y_d[1], label="v - v_d")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("image error [px]")
+    ax.grid(True)
+    ax.legend()
+    ax.set_title("Fig. 3a: position errors on the image plane")
+    save(fig, "fig3a_image_error.png")
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    if np.isfinite(c["e1_u"]).any():
+        ax.plot(t, c["e1_u"], label="e_1 (u row)")
+        ax.plot(t, c["e1_v"], label="e_1 (v row)")
+        ax.legend()
+    else:
+        ax.text(0.5, 0.5, "no estimator diagnostics in this run", ha="center", transform=ax.transAxes)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("estimated projection error e_1 [px * m]")
+    ax.grid(True)
+    ax.set_title("Fig. 3b: an estimated projection error (eq. 35)")
+    save(fig, "fig3b_projection_error.png")
+    return paths
