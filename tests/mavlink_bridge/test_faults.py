@@ -168,26 +168,34 @@ def test_hostile_traffic_is_counted_and_never_reaches_the_fmu(tmp_path, key):
     assert hit["rejected_messages"] == sum(hit["rejections"].values())
 
 
+def _children() -> set[int]:
+    """pids of this process's children (zombies included: they still have a /proc entry)."""
+    out = set()
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(stat[1]) == os.getpid():
+                out.add(int(d.name))
+    return out
+
+
 def test_ctrl_c_stops_every_process_and_keeps_the_results(tmp_path):
     scenario = load_scenario("paper", duration_s=30.0)
-    children: list[int] = []
+    before = _children()               # left by earlier tests of the session: not this run's
+    children: set[int] = set()
 
     def interrupt(t, _err):
-        for d in Path("/proc").iterdir():
-            if d.name.isdigit():
-                try:
-                    stat = (d / "stat").read_text().rsplit(")", 1)[1].split()
-                except OSError:
-                    continue
-                if int(stat[1]) == os.getpid():
-                    children.append(int(d.name))
+        children.update(_children() - before)
         if t >= 0.5:
             raise KeyboardInterrupt
     with pytest.raises(KeyboardInterrupt):
         run_cosim(scenario, tmp_path, transport="udp", progress=interrupt,
                   controller_factory=HOVER, grace_s=0.5)
-    assert children
-    for pid in set(children):
+    assert children                    # the controller process was seen
+    for pid in children:
         assert not Path(f"/proc/{pid}").exists()
     s = (tmp_path / "summary.json").read_text()
     assert '"reason": "interrupted"' in s and len(csv_rows(tmp_path / "trajectory.csv")) > 200
