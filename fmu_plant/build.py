@@ -20,8 +20,8 @@ from . import codegen
 
 PACKAGE_DIR = Path(__file__).resolve().parent
 SRC_DIR = PACKAGE_DIR / "src"
-C_SOURCES = ("model.c", "fmi2_glue.c")
-C_HEADERS = ("model.h",)
+C_SOURCES = ("model.c", "fmi_common.c", "fmi2_glue.c")
+C_HEADERS = ("model.h", "fmi_common.h")
 FMU_NAME = f"{codegen.MODEL_IDENTIFIER}.fmu"
 
 CFLAGS = [
@@ -128,7 +128,7 @@ def build_fmu(out_dir: str | os.PathLike[str] = "build") -> Path:
                 "documentation/README.txt",
                 "Helicopter plant FMU (helivs). Variables: docs/fmu_variables.md of the helivs\n"
                 "repository. Rebuild from sources/: cc -shared -fPIC -std=c99 -I<FMI 2.0 headers>\n"
-                "-Isources sources/model.c sources/fmi2_glue.c -lm\n",
+                "-Isources sources/model.c sources/fmi_common.c sources/fmi2_glue.c -lm\n",
             )
         os.replace(part, fmu_path)
     return fmu_path

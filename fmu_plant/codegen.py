@@ -10,7 +10,7 @@ import hashlib
 import uuid
 from xml.sax.saxutils import escape, quoteattr
 
-from .variables import STATE_NAMES, UNITS, VARIABLES, by_name
+from .variables import FMI3_EXTRA_VARIABLES, STATE_NAMES, UNITS, VARIABLES, by_name
 
 MODEL_IDENTIFIER = "Helicopter"
 MODEL_NAME = "Helicopter"
@@ -67,6 +67,15 @@ def guid() -> str:
     return "{" + str(uuid.UUID(bytes=h.digest()[:16], version=4)) + "}"
 
 
+def instantiation_token() -> str:
+    """FMI 3.0 instantiationToken: like :func:`guid`, over the 3.0 variables (2.0 table + extras)."""
+    h = hashlib.sha256()
+    h.update(b"FMI 3.0 " + FMU_VERSION.encode())
+    for v in (*VARIABLES, *FMI3_EXTRA_VARIABLES):
+        h.update(repr((v.name, v.vr, v.causality, v.variability, v.unit, v.start, v.type)).encode())
+    return "{" + str(uuid.UUID(bytes=h.digest()[:16], version=4)) + "}"
+
+
 def _index() -> dict[str, int]:
     return {v.name: i + 1 for i, v in enumerate(VARIABLES)}  # 1-based ScalarVariable index
 
@@ -97,15 +106,7 @@ def model_description(source_files: list[str] | None = None) -> str:
         f'  <CoSimulation modelIdentifier="{MODEL_IDENTIFIER}" canHandleVariableCommunicationStepSize="true"',
         f"    {caps}" + (f">{src}</CoSimulation>" if src else "/>"),
         "  <UnitDefinitions>",
-    ]
-    for u in units:
-        base = UNITS[u]
-        if base is None:
-            lines.append(f"    <Unit name={quoteattr(u)}/>")
-        else:
-            attrs = " ".join(f'{k}="{e}"' for k, e in base.items())
-            lines.append(f"    <Unit name={quoteattr(u)}><BaseUnit{' ' + attrs if attrs else ''}/></Unit>")
-    lines += [
+        *_unit_lines(units),
         "  </UnitDefinitions>",
         "  <LogCategories>",
         '    <Category name="logStatusWarning" description="warnings"/>',
@@ -157,6 +158,18 @@ def model_description(source_files: list[str] | None = None) -> str:
     return "\n".join(lines)
 
 
+def _unit_lines(units: list[str]) -> list[str]:
+    lines = []
+    for u in units:
+        base = UNITS[u]
+        if base is None:
+            lines.append(f"    <Unit name={quoteattr(u)}/>")
+        else:
+            attrs = " ".join(f'{k}="{e}"' for k, e in base.items())
+            lines.append(f"    <Unit name={quoteattr(u)}><BaseUnit{' ' + attrs if attrs else ''}/></Unit>")
+    return lines
+
+
 def _ranges() -> dict[str, tuple[int, int]]:
     """First VR and count of each contiguous block of Real variables (checked)."""
     blocks: dict[str, list[int]] = {"param": [], "input": [], "output": [], "der": []}
@@ -169,7 +182,7 @@ def _ranges() -> dict[str, tuple[int, int]]:
     for k, vrs in blocks.items():
         assert vrs == list(range(vrs[0], vrs[0] + len(vrs))), f"{k} value references not contiguous"
         out[k] = (vrs[0], len(vrs))
-    assert out["param"][0] == 0, "fmi2_glue.c assumes the parameters start at value reference 0"
+    assert out["param"][0] == 0, "fmi_common.c assumes the parameters start at value reference 0"
     return out
 
 
@@ -185,10 +198,18 @@ def c_header() -> str:
         "",
         f'#define HV_MODEL_IDENTIFIER "{MODEL_IDENTIFIER}"',
         f'#define HV_GUID "{guid()}"',
+        f'#define HV_INSTANTIATION_TOKEN "{instantiation_token()}"',
         "",
         "/* value references */",
     ]
     for v in VARIABLES:
+        L.append(f"#define VR_{c_ident(v.name)} {v.vr}u")
+    extra = list(FMI3_EXTRA_VARIABLES)
+    assert extra[0].name == "time" and extra[0].vr == VARIABLES[-1].vr + 1
+    assert [v.vr for v in extra] == list(range(extra[0].vr, extra[0].vr + len(extra)))
+    assert len(extra) == 1 + N_EVENT_INDICATORS
+    L += ["", "/* FMI 3.0 only: the independent variable, then the event-indicator variables */"]
+    for v in extra:
         L.append(f"#define VR_{c_ident(v.name)} {v.vr}u")
     L += [
         "",
@@ -204,6 +225,10 @@ def c_header() -> str:
         f"#define HV_VR_FIRST_DER {r['der'][0]}u",
         f"#define HV_N_STATES {len(STATE_NAMES)}",
         f"#define HV_N_EVENT_INDICATORS {N_EVENT_INDICATORS}",
+        f"#define HV_VR_FIRST_EXTRA {extra[0].vr}u",
+        f"#define HV_N_EXTRA {len(extra)}",
+        f"#define HV_VR_TIME VR_{extra[0].name}",
+        f"#define HV_VR_FIRST_INDICATOR VR_{extra[1].name}",
         "",
         "/* continuous-state vector layout (same order as ModelStructure/Derivatives) */",
     ]
@@ -225,6 +250,9 @@ def c_header() -> str:
         L.append(f'    "{v.name}",')
     L += ["};", "static const char *const hv_boolean_names[HV_N_BOOLEAN] = {"]
     for v in bools:
+        L.append(f'    "{v.name}",')
+    L += ["};", "static const char *const hv_extra_names[HV_N_EXTRA] = {"]
+    for v in extra:
         L.append(f'    "{v.name}",')
     L += ["};", "#endif /* HV_DEFINE_VARIABLE_TABLES */", "", "#endif", ""]
     return "\n".join(L)

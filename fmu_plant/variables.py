@@ -27,6 +27,7 @@ __all__ = [
     "C_Q",
     "D_Q",
     "by_name",
+    "FMI3_EXTRA_VARIABLES",
 ]
 
 # --- derived defaults (paper Section IV + docs/model.md) ------------------------------------------
@@ -43,7 +44,7 @@ S = math.sqrt(0.5)  # exact 1/sqrt(2) so that Rc is orthonormal to ~1e-16
 @dataclass(frozen=True)
 class Variable:
     name: str
-    causality: str  # parameter | input | output | local
+    causality: str  # parameter | input | output | local | independent (FMI 3.0 time only)
     variability: str  # fixed | continuous | discrete
     unit: str
     description: str
@@ -222,4 +223,26 @@ UNITS: dict[str, dict[str, int] | None] = {
     "1/s": {"s": -1},
     "1": {},
     "px": None,
+    "px.m": None,  # FMI 3.0 event indicators (pixels times metres of depth)
 }
+
+# --- FMI 3.0 only --------------------------------------------------------------------------------
+# FMI 3.0 declares the independent variable (time) as a variable, and its event indicators are
+# variables referenced by ModelStructure/EventIndicator. They take the value references after the
+# table above (which the 2.0 and 3.0 FMUs share unchanged: same names, units, starts, VRs) and are
+# not part of the FMI 2.0 FMU. The indicators are those of model.c (hv_event_indicators), in order.
+_EI = [
+    ("ei_depth", "m", "event indicator z0 = depth (visible needs > 0)"),
+    ("ei_u_min", "px.m", "event indicator z1 = a_u p_c,x + u0 p_c,z (>= 0 <=> img_u >= 0)"),
+    ("ei_u_max", "px.m", "event indicator z2 = (img_width - u0) p_c,z - a_u p_c,x (> 0 <=> img_u < img_width)"),
+    ("ei_v_min", "px.m", "event indicator z3 = a_v p_c,y + v0 p_c,z (>= 0 <=> img_v >= 0)"),
+    ("ei_v_max", "px.m", "event indicator z4 = (img_height - v0) p_c,z - a_v p_c,y (> 0 <=> img_v < img_height)"),
+]
+FMI3_EXTRA_VARIABLES: tuple[Variable, ...] = tuple(
+    Variable(**{**v.__dict__, "vr": len(VARIABLES) + i})
+    for i, v in enumerate(
+        [Variable("time", "independent", "continuous", "s", "simulation time", "t")]
+        + [Variable(n, "local", "continuous", u, d, "-") for n, u, d in _EI]
+    )
+)
+assert not {v.name for v in FMI3_EXTRA_VARIABLES} & set(_BY_NAME)
