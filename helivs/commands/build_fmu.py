@@ -9,12 +9,13 @@ from fmu_plant import BuildError, build_fmu, variables_markdown
 
 
 def add_parser(sub) -> None:
-    b = sub.add_parser("build-fmu", help="compile the C plant and write Helicopter.fmu",
+    b = sub.add_parser("build-fmu", help="compile the C plant and write Helicopter.fmu (or Helicopter3.fmu)",
                        description="Compile fmu_plant/src with the system C compiler into DIR/Helicopter.fmu "
-                                   "(FMI 2.0 CS + ME) and print its path. Runs build it on demand into "
-                                   "the FMU cache (see docs/INTERFACES.md); this command builds a copy "
-                                   "where you want it.")
+                                   "(FMI 2.0 CS + ME) or, with --fmi 3, DIR/Helicopter3.fmu (FMI 3.0 CS + "
+                                   "ME) and print its path. Runs build it on demand into the FMU cache "
+                                   "(see docs/INTERFACES.md); this command builds a copy where you want it.")
     b.add_argument("--out", default="build", metavar="DIR", help="output folder (default: build)")
+    b.add_argument("--fmi", type=int, choices=(2, 3), default=2, help="FMI version (default: 2)")
     b.set_defaults(func=_build)
     d = sub.add_parser("fmu-docs", help="write the FMU variable table (markdown) generated from variables.py",
                        description="Regenerate docs/fmu_variables.md from fmu_plant/variables.py.")
@@ -24,7 +25,7 @@ def add_parser(sub) -> None:
 
 def _build(args: argparse.Namespace) -> int:
     try:
-        print(build_fmu(args.out))
+        print(build_fmu(args.out, fmi_version=args.fmi))
     except BuildError as exc:
         print(f"helivs build-fmu: {exc}", file=sys.stderr)
         return 2
