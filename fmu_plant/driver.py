@@ -1,9 +1,12 @@
-"""Thin, typed Python driver for Helicopter.fmu over FMPy (docs/INTERFACES.md, section fmu_plant).
+"""Thin, typed Python driver for the plant FMU over FMPy (docs/INTERFACES.md, section fmu_plant).
 
+Works with either FMU, Helicopter.fmu (FMI 2.0) or Helicopter3.fmu (FMI 3.0, docs/fmi3.md): the
+version is read from the modelDescription (``Plant.fmi_version``) and the Python API is the same.
 FMPy loads the FMU and drives its life cycle; the hot path (set the 4 inputs, doStep, read all
 outputs) calls the raw ``fmi2SetReal`` / ``fmi2DoStep`` / ``fmi2GetReal`` / ``fmi2GetBoolean``
-symbols of the shared library with preallocated ctypes buffers, which is several times cheaper
-than FMPy's convenience wrappers (they build new ctypes arrays on every call).
+(FMI 3.0: ``fmi3SetFloat64`` / ``fmi3DoStep`` / ``fmi3GetFloat64`` / ``fmi3GetBoolean``) symbols
+of the shared library with preallocated ctypes buffers, which is several times cheaper than
+FMPy's convenience wrappers (they build new ctypes arrays on every call).
 
 Every non-OK status raises :class:`FMUError` carrying the messages the FMU logged during the call.
 """
@@ -11,6 +14,7 @@ Every non-OK status raises :class:`FMUError` carrying the messages the FMU logge
 from __future__ import annotations
 
 import atexit
+import ctypes
 import math
 import os
 import shutil
@@ -18,7 +22,7 @@ import struct
 import tempfile
 import threading
 from collections.abc import Iterable, Mapping, Sequence
-from ctypes import POINTER, byref, c_double, c_int, c_size_t, c_uint, c_void_p
+from ctypes import POINTER, byref, c_bool, c_double, c_int, c_size_t, c_uint, c_void_p
 from pathlib import Path
 from types import TracebackType
 from typing import Literal
@@ -29,13 +33,69 @@ from .variables import INPUT_NAMES, OUTPUT_NAMES, PARAMETER_DEFAULTS, STATE_NAME
 
 __all__ = ["Plant", "PlantState", "FMUError"]
 
-_STATUS = {0: "fmi2OK", 1: "fmi2Warning", 2: "fmi2Discard", 3: "fmi2Error", 4: "fmi2Fatal", 5: "fmi2Pending"}
+_STATUS = {0: "OK", 1: "Warning", 2: "Discard", 3: "Error", 4: "Fatal", 5: "Pending"}
+
+# the FMI function behind each operation of the driver, per FMI version (FMUError.function);
+# FMI 3.0 has no fmi3SetupExperiment (the start time is an argument of fmi3EnterInitializationMode)
+_API: dict[int, dict[str, str]] = {
+    2: {
+        "SetupExperiment": "fmi2SetupExperiment",
+        "EnterInitializationMode": "fmi2EnterInitializationMode",
+        "ExitInitializationMode": "fmi2ExitInitializationMode",
+        "SetReal": "fmi2SetReal",
+        "GetReal": "fmi2GetReal",
+        "GetBoolean": "fmi2GetBoolean",
+        "DoStep": "fmi2DoStep",
+        "SetTime": "fmi2SetTime",
+        "SetContinuousStates": "fmi2SetContinuousStates",
+        "GetContinuousStates": "fmi2GetContinuousStates",
+        "GetDerivatives": "fmi2GetDerivatives",
+        "GetEventIndicators": "fmi2GetEventIndicators",
+        "CompletedIntegratorStep": "fmi2CompletedIntegratorStep",
+        "EnterEventMode": "fmi2EnterEventMode",
+        "NewDiscreteStates": "fmi2NewDiscreteStates",
+        "EnterContinuousTimeMode": "fmi2EnterContinuousTimeMode",
+        "GetFMUstate": "fmi2GetFMUstate",
+        "SetFMUstate": "fmi2SetFMUstate",
+        "FreeFMUstate": "fmi2FreeFMUstate",
+        "SerializeFMUstate": "fmi2SerializeFMUstate",
+        "DeSerializeFMUstate": "fmi2DeSerializeFMUstate",
+        "GetDirectionalDerivative": "fmi2GetDirectionalDerivative",
+        "Reset": "fmi2Reset",
+        "FreeInstance": "fmi2FreeInstance",
+    },
+    3: {
+        "EnterInitializationMode": "fmi3EnterInitializationMode",
+        "ExitInitializationMode": "fmi3ExitInitializationMode",
+        "SetReal": "fmi3SetFloat64",
+        "GetReal": "fmi3GetFloat64",
+        "GetBoolean": "fmi3GetBoolean",
+        "DoStep": "fmi3DoStep",
+        "SetTime": "fmi3SetTime",
+        "SetContinuousStates": "fmi3SetContinuousStates",
+        "GetContinuousStates": "fmi3GetContinuousStates",
+        "GetDerivatives": "fmi3GetContinuousStateDerivatives",
+        "GetEventIndicators": "fmi3GetEventIndicators",
+        "CompletedIntegratorStep": "fmi3CompletedIntegratorStep",
+        "EnterEventMode": "fmi3EnterEventMode",
+        "NewDiscreteStates": "fmi3UpdateDiscreteStates",
+        "EnterContinuousTimeMode": "fmi3EnterContinuousTimeMode",
+        "GetFMUstate": "fmi3GetFMUState",
+        "SetFMUstate": "fmi3SetFMUState",
+        "FreeFMUstate": "fmi3FreeFMUState",
+        "SerializeFMUstate": "fmi3SerializeFMUState",
+        "DeSerializeFMUstate": "fmi3DeserializeFMUState",
+        "GetDirectionalDerivative": "fmi3GetDirectionalDerivative",
+        "Reset": "fmi3Reset",
+        "FreeInstance": "fmi3FreeInstance",
+    },
+}
 _STATE_HEADER = struct.Struct("<4sd")  # magic, driver time; then the FMU's own serialized state
 _STATE_MAGIC = b"HVP1"
 
 
 class FMUError(Exception):
-    """An FMI call returned a status other than fmi2OK/fmi2Warning (or the driver was misused).
+    """An FMI call returned a status other than OK/Warning (or the driver was misused).
 
     ``function`` is the FMI function, ``status`` its status code, ``messages`` the log messages
     the FMU emitted during the call (the first of them is part of ``str(err)``).
@@ -45,7 +105,8 @@ class FMUError(Exception):
         self.function = function
         self.status = status
         self.messages = list(messages)
-        st = _STATUS.get(status, str(status)) if status is not None else "error"
+        prefix = function[:4] if function.startswith(("fmi2", "fmi3")) else "fmi2"
+        st = prefix + _STATUS[status] if status in _STATUS else str(status) if status is not None else "error"
         text = "; ".join(self.messages) if self.messages else "(the FMU logged no message)"
         super().__init__(f"{function} -> {st}: {text}")
 
@@ -84,7 +145,8 @@ def _extract(fmu_path: Path) -> str:
 
 
 class PlantState:
-    """An FMU state (fmi2GetFMUstate) owned by one :class:`Plant`; freed with it or on ``free()``."""
+    """An FMU state (fmi2GetFMUstate / fmi3GetFMUState) owned by one :class:`Plant`; freed with
+    it or on ``free()``."""
 
     __slots__ = ("_plant", "_ptr", "time")
 
@@ -97,7 +159,7 @@ class PlantState:
         """Release the FMU's memory for this state now (otherwise at Plant.close())."""
         plant = self._plant
         if self._ptr is not None and self._ptr.value and plant._fmu is not None:
-            plant._fmu.fmi2FreeFMUstate(plant._fmu.component, byref(self._ptr))
+            getattr(plant._fmu, plant._api["FreeFMUstate"])(plant._fmu.component, byref(self._ptr))
         self._ptr = None
         try:
             plant._states.remove(self)
@@ -113,7 +175,8 @@ class Plant:
     ...     p.do_step(0.002)
     ...     y = p.outputs()
 
-    ``interface="cs"`` uses FMI 2.0 Co-Simulation (RK4 inside the FMU, sub-steps <= h_max).
+    ``fmu_path`` is an FMI 2.0 or an FMI 3.0 FMU of the plant (``fmi_version`` tells which).
+    ``interface="cs"`` uses Co-Simulation (RK4 inside the FMU, sub-steps <= h_max).
     ``interface="me"`` uses Model Exchange: ``do_step`` then integrates with the same fixed-step
     RK4 (sub-steps <= h_max, quaternion renormalised after each) in Python, handling the
     ``visible`` state events at sub-step ends; ME also offers :meth:`derivatives`,
@@ -130,7 +193,6 @@ class Plant:
         start_time: float = 0.0,
     ) -> None:
         from fmpy import read_model_description
-        from fmpy.fmi2 import FMU2Model, FMU2Slave
 
         if interface not in ("cs", "me"):
             raise ValueError(f"interface must be 'cs' or 'me', not {interface!r}")
@@ -149,6 +211,9 @@ class Plant:
 
         self.model_description = read_model_description(str(self.fmu_path))
         md = self.model_description
+        #: 2 or 3, from the modelDescription's fmiVersion
+        self.fmi_version: int = 3 if str(md.fmiVersion).startswith("3") else 2
+        self._api = _API[self.fmi_version]
         self._vars = {v.name: v for v in md.modelVariables}
         self.vr: dict[str, int] = {v.name: v.valueReference for v in md.modelVariables}
         missing = [n for n in (*INPUT_NAMES, *OUTPUT_NAMES) if n not in self.vr]
@@ -157,37 +222,53 @@ class Plant:
         unzipdir = _extract(self.fmu_path)
 
         # logger: keep the messages of the current call
-        from fmpy import calloc, free
-        from fmpy.fmi2 import (
-            fmi2CallbackAllocateMemoryTYPE,
-            fmi2CallbackFreeMemoryTYPE,
-            fmi2CallbackFunctions,
-            fmi2CallbackLoggerTYPE,
-        )
-
-        def _logger(env, instance, status, category, message):  # noqa: ANN001
+        def _keep(message: bytes | None, unescape: bool) -> None:
             text = message.decode("utf-8", "replace") if message else ""
-            self._log.append(text.replace("%%", "%"))
+            self._log.append(text.replace("%%", "%") if unescape else text)
             if len(self._log) > 100:
                 del self._log[:50]
 
-        self._logger_cb = fmi2CallbackLoggerTYPE(_logger)
-        self._callbacks = fmi2CallbackFunctions()
-        self._callbacks.logger = self._logger_cb
-        self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-        self._callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-
-        cls = FMU2Slave if interface == "cs" else FMU2Model
         model_id = (md.coSimulation if interface == "cs" else md.modelExchange).modelIdentifier
-        fmu = cls(
-            guid=md.guid,
-            unzipDirectory=unzipdir,
-            modelIdentifier=model_id,
-            instanceName=instance_name,
-        )
+        kw = dict(guid=md.guid, unzipDirectory=unzipdir, modelIdentifier=model_id, instanceName=instance_name)
+        if self.fmi_version == 2:
+            from fmpy import calloc, free
+            from fmpy.fmi2 import (
+                FMU2Model,
+                FMU2Slave,
+                fmi2CallbackAllocateMemoryTYPE,
+                fmi2CallbackFreeMemoryTYPE,
+                fmi2CallbackFunctions,
+                fmi2CallbackLoggerTYPE,
+            )
+
+            # FMI 2.0: `message` is a printf format (the FMU escapes '%')
+            self._logger_cb = fmi2CallbackLoggerTYPE(lambda env, inst, st, cat, msg: _keep(msg, True))
+            self._callbacks = fmi2CallbackFunctions()
+            self._callbacks.logger = self._logger_cb
+            self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+            self._callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+            fmu = (FMU2Slave if interface == "cs" else FMU2Model)(**kw)
+
+            def instantiate() -> None:
+                fmu.instantiate(callbacks=self._callbacks)
+
+            inst_name = "fmi2Instantiate"
+        else:
+            from fmpy.fmi3 import FMU3Model, FMU3Slave
+
+            # FMI 3.0: plain text; FMPy wraps (and keeps alive) the logMessage callback
+            def _logger3(env, status, category, message):  # noqa: ANN001, ANN202
+                _keep(message, False)
+
+            fmu = (FMU3Slave if interface == "cs" else FMU3Model)(**kw)
+
+            def instantiate() -> None:
+                fmu.instantiate(logMessage=_logger3)
+
+            inst_name = "fmi3InstantiateCoSimulation" if interface == "cs" else "fmi3InstantiateModelExchange"
         self._fmu = fmu
         try:
-            self._call("fmi2Instantiate", lambda: fmu.instantiate(callbacks=self._callbacks))
+            self._call(inst_name, instantiate)
         except BaseException:
             fmu.freeLibrary()
             self._fmu = None
@@ -228,22 +309,44 @@ class Plant:
             f.restype = restype
             return f
 
-        self._raw_set_real = fn("fmi2SetReal", [c_void_p, POINTER(c_uint), c_size_t, POINTER(c_double)])
-        self._raw_get_real = fn("fmi2GetReal", [c_void_p, POINTER(c_uint), c_size_t, POINTER(c_double)])
-        self._raw_get_bool = fn("fmi2GetBoolean", [c_void_p, POINTER(c_uint), c_size_t, POINTER(c_int)])
-        if self.interface == "cs":
-            self._raw_do_step = fn("fmi2DoStep", [c_void_p, c_double, c_double, c_int])
+        a = self._api
+        vrp, dp = POINTER(c_uint), POINTER(c_double)
+        if self.fmi_version == 2:
+            self._raw_set_real = fn(a["SetReal"], [c_void_p, vrp, c_size_t, dp])
+            self._raw_get_real = fn(a["GetReal"], [c_void_p, vrp, c_size_t, dp])
+            self._raw_get_bool = fn(a["GetBoolean"], [c_void_p, vrp, c_size_t, POINTER(c_int)])
+            bool_t = c_int
+            if self.interface == "cs":
+                self._raw_do_step = fn(a["DoStep"], [c_void_p, c_double, c_double, c_int])
         else:
-            self._raw_set_time = fn("fmi2SetTime", [c_void_p, c_double])
-            self._raw_set_x = fn("fmi2SetContinuousStates", [c_void_p, POINTER(c_double), c_size_t])
-            self._raw_get_x = fn("fmi2GetContinuousStates", [c_void_p, POINTER(c_double), c_size_t])
-            self._raw_get_dx = fn("fmi2GetDerivatives", [c_void_p, POINTER(c_double), c_size_t])
-            self._raw_get_z = fn("fmi2GetEventIndicators", [c_void_p, POINTER(c_double), c_size_t])
+            # FMI 3.0 getters/setters take nValues (= nValueReferences: no arrays); fmi3DoStep
+            # returns four flags through pointers (preallocated here)
+            set3 = fn(a["SetReal"], [c_void_p, vrp, c_size_t, dp, c_size_t])
+            get3 = fn(a["GetReal"], [c_void_p, vrp, c_size_t, dp, c_size_t])
+            getb3 = fn(a["GetBoolean"], [c_void_p, vrp, c_size_t, POINTER(c_bool), c_size_t])
+            self._raw_set_real = lambda comp, vr, n, buf: set3(comp, vr, n, buf, n)
+            self._raw_get_real = lambda comp, vr, n, buf: get3(comp, vr, n, buf, n)
+            self._raw_get_bool = lambda comp, vr, n, buf: getb3(comp, vr, n, buf, n)
+            bool_t = c_bool
+            if self.interface == "cs":
+                bp = POINTER(c_bool)
+                step3 = fn(a["DoStep"], [c_void_p, c_double, c_double, c_bool, bp, bp, bp, dp])
+                self._step_flags = (c_bool(), c_bool(), c_bool())
+                self._last_time = c_double()
+                p_ev, p_term, p_early = (ctypes.pointer(f) for f in self._step_flags)
+                p_last = ctypes.pointer(self._last_time)
+                self._raw_do_step = lambda comp, t, h, noset: step3(comp, t, h, noset, p_ev, p_term, p_early, p_last)
+        if self.interface == "me":
+            self._raw_set_time = fn(a["SetTime"], [c_void_p, c_double])
+            self._raw_set_x = fn(a["SetContinuousStates"], [c_void_p, dp, c_size_t])
+            self._raw_get_x = fn(a["GetContinuousStates"], [c_void_p, dp, c_size_t])
+            self._raw_get_dx = fn(a["GetDerivatives"], [c_void_p, dp, c_size_t])
+            self._raw_get_z = fn(a["GetEventIndicators"], [c_void_p, dp, c_size_t])
 
         self._in_vr = (c_uint * 4)(*(self.vr[n] for n in INPUT_NAMES))
         self._in_buf = (c_double * 4)()
         self._n4 = c_size_t(4)
-        real_out = [n for n in OUTPUT_NAMES if self._vars[n].type == "Real"]
+        real_out = [n for n in OUTPUT_NAMES if self._vars[n].type in ("Real", "Float64")]
         bool_out = [n for n in OUTPUT_NAMES if self._vars[n].type == "Boolean"]
         self._real_out_names = tuple(real_out)
         self._bool_out_names = tuple(bool_out)
@@ -251,11 +354,11 @@ class Plant:
         self._out_buf = (c_double * len(real_out))()
         self._n_out = c_size_t(len(real_out))
         self._bout_vr = (c_uint * len(bool_out))(*(self.vr[n] for n in bool_out))
-        self._bout_buf = (c_int * len(bool_out))()
+        self._bout_buf = (bool_t * len(bool_out))()
         self._n_bout = c_size_t(len(bool_out))
         self._one_vr = (c_uint * 1)()
         self._one_buf = (c_double * 1)()
-        self._one_ibuf = (c_int * 1)()
+        self._one_ibuf = (bool_t * 1)()
         self._n1 = c_size_t(1)
         nx = len(STATE_NAMES)
         self._nx = c_size_t(nx)
@@ -266,38 +369,43 @@ class Plant:
         self._h_max = float(self.params.get("h_max", PARAMETER_DEFAULTS["h_max"]))
 
     def _initialize(self) -> None:
-        fmu = self._fmu
-        self._call("fmi2SetupExperiment", lambda: fmu.setupExperiment(startTime=self.start_time))
+        fmu, a = self._fmu, self._api
+        if self.fmi_version == 2:
+            self._call(a["SetupExperiment"], lambda: fmu.setupExperiment(startTime=self.start_time))
         if self.params:
             names = list(self.params)
-            self._call(
-                "fmi2SetReal", lambda: fmu.setReal([self.vr[n] for n in names], [self.params[n] for n in names])
-            )
-        self._call("fmi2EnterInitializationMode", fmu.enterInitializationMode)
-        self._call("fmi2ExitInitializationMode", fmu.exitInitializationMode)
-        if self._log:  # fmi2Warning (e.g. inertia violating the triangle inequality)
+            vrs, vals = [self.vr[n] for n in names], [self.params[n] for n in names]
+            setter = fmu.setReal if self.fmi_version == 2 else fmu.setFloat64
+            self._call(a["SetReal"], lambda: setter(vrs, vals))
+        if self.fmi_version == 2:
+            self._call(a["EnterInitializationMode"], fmu.enterInitializationMode)
+        else:
+            self._call(a["EnterInitializationMode"], lambda: fmu.enterInitializationMode(startTime=self.start_time))
+        self._call(a["ExitInitializationMode"], fmu.exitInitializationMode)
+        if self._log:  # Warning status (e.g. inertia violating the triangle inequality)
             import warnings
 
             warnings.warn(f"Helicopter FMU: {'; '.join(self._log)}", RuntimeWarning, stacklevel=3)
         if self.interface == "me":
             self._event_iteration()
-            self._call("fmi2EnterContinuousTimeMode", fmu.enterContinuousTimeMode)
+            self._call(a["EnterContinuousTimeMode"], fmu.enterContinuousTimeMode)
             self._read_event_indicators()
             self._z_prev = list(self._z_buf)
         self._time = self.start_time
 
     def _event_iteration(self) -> None:
-        fmu = self._fmu
+        fmu, name = self._fmu, self._api["NewDiscreteStates"]
+        update = fmu.newDiscreteStates if self.fmi_version == 2 else fmu.updateDiscreteStates
         while True:
-            info = self._call("fmi2NewDiscreteStates", fmu.newDiscreteStates)
+            info = self._call(name, update)
             if info[1]:  # terminateSimulation
-                raise FMUError("fmi2NewDiscreteStates", None, ["the FMU asked to terminate"])
-            if not info[0]:  # newDiscreteStatesNeeded
+                raise FMUError(name, None, ["the FMU asked to terminate"])
+            if not info[0]:  # newDiscreteStatesNeeded / discreteStatesNeedUpdate
                 break
 
     def _read_event_indicators(self) -> None:
         del self._log[:]
-        self._check("fmi2GetEventIndicators", self._raw_get_z(self._comp, self._z_buf, self._nz))
+        self._check(self._api["GetEventIndicators"], self._raw_get_z(self._comp, self._z_buf, self._nz))
 
     # --- context manager ----------------------------------------------------------------------
 
@@ -321,7 +429,7 @@ class Plant:
             s.free()
         self._states.clear()
         try:
-            fmu.fmi2FreeInstance(fmu.component)
+            getattr(fmu, self._api["FreeInstance"])(fmu.component)
         finally:
             fmu.freeLibrary()
             self._fmu = None
@@ -350,7 +458,7 @@ class Plant:
         b[0], b[1], b[2], b[3] = u, tau_x, tau_y, tau_z
         status = self._raw_set_real(self._comp, self._in_vr, self._n4, b)
         if status:
-            self._check("fmi2SetReal", status)
+            self._check(self._api["SetReal"], status)
 
     def do_step(self, h: float) -> None:
         """Advance the plant by h seconds with the inputs held."""
@@ -358,7 +466,7 @@ class Plant:
             del self._log[:]
             status = self._raw_do_step(self._comp, self._time, h, 1)
             if status:
-                self._check("fmi2DoStep", status)
+                self._check(self._api["DoStep"], status)
             self._time += h
         else:
             self._me_step(h)
@@ -368,10 +476,10 @@ class Plant:
         del self._log[:]
         status = self._raw_get_real(self._comp, self._out_vr, self._n_out, self._out_buf)
         if status:
-            self._check("fmi2GetReal", status)
+            self._check(self._api["GetReal"], status)
         status = self._raw_get_bool(self._comp, self._bout_vr, self._n_bout, self._bout_buf)
         if status:
-            self._check("fmi2GetBoolean", status)
+            self._check(self._api["GetBoolean"], status)
         y = dict(zip(self._real_out_names, self._out_buf[:]))  # slicing: one C-level copy
         for n, b in zip(self._bool_out_names, self._bout_buf[:]):
             y[n] = 1.0 if b else 0.0
@@ -381,7 +489,7 @@ class Plant:
         """The Real outputs (OUTPUT_NAMES without ``visible``, same order) as a new array."""
         status = self._raw_get_real(self._comp, self._out_vr, self._n_out, self._out_buf)
         if status:
-            self._check("fmi2GetReal", status)
+            self._check(self._api["GetReal"], status)
         return np.frombuffer(self._out_buf, dtype=np.float64).copy()
 
     def _select(self, name: str):
@@ -398,25 +506,26 @@ class Plant:
         """Any variable by name (parameters, inputs, outputs, der(...)); Booleans as 0.0/1.0."""
         v = self._select(name)
         if v.type == "Boolean":
-            self._check("fmi2GetBoolean", self._raw_get_bool(self._comp, self._one_vr, self._n1, self._one_ibuf))
+            self._check(self._api["GetBoolean"], self._raw_get_bool(self._comp, self._one_vr, self._n1, self._one_ibuf))
             return 1.0 if self._one_ibuf[0] else 0.0
-        self._check("fmi2GetReal", self._raw_get_real(self._comp, self._one_vr, self._n1, self._one_buf))
+        self._check(self._api["GetReal"], self._raw_get_real(self._comp, self._one_vr, self._n1, self._one_buf))
         return float(self._one_buf[0])
 
     def set(self, name: str, value: float) -> None:
         """Set one Real variable by name (inputs; parameters are rejected by the FMU after init)."""
         self._select(name)
         self._one_buf[0] = value
-        self._check("fmi2SetReal", self._raw_set_real(self._comp, self._one_vr, self._n1, self._one_buf))
+        self._check(self._api["SetReal"], self._raw_set_real(self._comp, self._one_vr, self._n1, self._one_buf))
 
     # --- FMU state ----------------------------------------------------------------------------
 
     def get_state(self) -> PlantState:
-        """Snapshot of the complete FMU state (fmi2GetFMUstate) plus the driver's time."""
+        """Snapshot of the complete FMU state (fmi2GetFMUstate / fmi3GetFMUState) plus the
+        driver's time."""
         self._alive()
         ptr = c_void_p()
-        fmu = self._fmu
-        self._call("fmi2GetFMUstate", lambda: fmu.fmi2GetFMUstate(fmu.component, byref(ptr)))
+        fmu, name = self._fmu, self._api["GetFMUstate"]
+        self._call(name, lambda: getattr(fmu, name)(fmu.component, byref(ptr)))
         s = PlantState(self, ptr, self._time)
         self._states.append(s)
         return s
@@ -425,9 +534,9 @@ class Plant:
         """Restore a snapshot taken from this plant with :meth:`get_state`."""
         self._alive()
         if state._plant is not self or state._ptr is None:
-            raise FMUError("fmi2SetFMUstate", None, ["state of another Plant or already freed"])
-        fmu = self._fmu
-        self._call("fmi2SetFMUstate", lambda: fmu.fmi2SetFMUstate(fmu.component, state._ptr))
+            raise FMUError(self._api["SetFMUstate"], None, ["state of another Plant or already freed"])
+        fmu, name = self._fmu, self._api["SetFMUstate"]
+        self._call(name, lambda: getattr(fmu, name)(fmu.component, state._ptr))
         self._time = state.time
         if self.interface == "me":
             self._read_event_indicators()
@@ -438,7 +547,7 @@ class Plant:
         s = self.get_state()
         try:
             fmu = self._fmu
-            data = self._call("fmi2SerializeFMUstate", lambda: fmu.serializeFMUstate(s._ptr))
+            data = self._call(self._api["SerializeFMUstate"], lambda: fmu.serializeFMUState(s._ptr))
         finally:
             s.free()
         return _STATE_HEADER.pack(_STATE_MAGIC, self._time) + bytes(data)
@@ -447,11 +556,11 @@ class Plant:
         """Restore a state produced by :meth:`serialize_state` (of any Plant of the same FMU)."""
         self._alive()
         if len(data) < _STATE_HEADER.size or data[:4] != _STATE_MAGIC:
-            raise FMUError("fmi2DeSerializeFMUstate", None, ["not a serialized Plant state"])
+            raise FMUError(self._api["DeSerializeFMUstate"], None, ["not a serialized Plant state"])
         _, t = _STATE_HEADER.unpack_from(data)
         fmu = self._fmu
         st = self._call(
-            "fmi2DeSerializeFMUstate", lambda: fmu.deSerializeFMUstate(data[_STATE_HEADER.size :])
+            self._api["DeSerializeFMUstate"], lambda: fmu.deserializeFMUState(data[_STATE_HEADER.size :])
         )
         tmp = PlantState(self, st, t)
         try:
@@ -460,16 +569,17 @@ class Plant:
             tmp.free()
 
     def reset(self) -> None:
-        """fmi2Reset, then initialise again with the same parameters: t = start_time, inputs 0."""
+        """fmi2Reset / fmi3Reset, then initialise again with the same parameters: t = start_time,
+        inputs 0."""
         self._alive()
         fmu = self._fmu
-        self._call("fmi2Reset", fmu.reset)
+        self._call(self._api["Reset"], fmu.reset)
         self._initialize()
 
     # --- linearisation helpers ----------------------------------------------------------------
 
     def jacobian(self, unknowns: Sequence[str], knowns: Sequence[str]) -> np.ndarray:
-        """d unknowns / d knowns from fmi2GetDirectionalDerivative (knowns: inputs or states;
+        """d unknowns / d knowns from fmi2/3GetDirectionalDerivative (knowns: inputs or states;
         unknowns: Real outputs or der(...)). Shape (len(unknowns), len(knowns))."""
         self._alive()
         fmu = self._fmu
@@ -478,7 +588,7 @@ class Plant:
         J = np.empty((len(uvr), len(kvr)))
         for j, k in enumerate(kvr):
             J[:, j] = self._call(
-                "fmi2GetDirectionalDerivative", lambda: fmu.getDirectionalDerivative(uvr, [k], [1.0])
+                self._api["GetDirectionalDerivative"], lambda: fmu.getDirectionalDerivative(uvr, [k], [1.0])
             )
         return J
 
@@ -486,7 +596,7 @@ class Plant:
         """ME only: the continuous-state vector (order STATE_NAMES)."""
         self._me_only()
         del self._log[:]
-        self._check("fmi2GetContinuousStates", self._raw_get_x(self._comp, self._x_buf, self._nx))
+        self._check(self._api["GetContinuousStates"], self._raw_get_x(self._comp, self._x_buf, self._nx))
         return np.array(self._x_buf)
 
     def set_continuous_states(self, x: Iterable[float]) -> None:
@@ -498,13 +608,13 @@ class Plant:
         for i, v in enumerate(xs):
             self._x_buf[i] = v
         del self._log[:]
-        self._check("fmi2SetContinuousStates", self._raw_set_x(self._comp, self._x_buf, self._nx))
+        self._check(self._api["SetContinuousStates"], self._raw_set_x(self._comp, self._x_buf, self._nx))
 
     def derivatives(self) -> np.ndarray:
         """ME only: the state derivatives at the current state and inputs."""
         self._me_only()
         del self._log[:]
-        self._check("fmi2GetDerivatives", self._raw_get_dx(self._comp, self._dx_buf, self._nx))
+        self._check(self._api["GetDerivatives"], self._raw_get_dx(self._comp, self._dx_buf, self._nx))
         return np.array(self._dx_buf)
 
     def _me_only(self) -> None:
@@ -521,17 +631,17 @@ class Plant:
         n = max(1, math.ceil(H / self._h_max * (1.0 - 1e-12)))
         h = H / n
         nx = len(STATE_NAMES)
-        comp, xb, dxb = self._comp, self._x_buf, self._dx_buf
+        comp, xb, dxb, a = self._comp, self._x_buf, self._dx_buf, self._api
         del self._log[:]
-        self._check("fmi2GetContinuousStates", self._raw_get_x(comp, xb, self._nx))
+        self._check(a["GetContinuousStates"], self._raw_get_x(comp, xb, self._nx))
         x = np.array(xb)
         t0 = self._time
 
         def f(t: float, xv: np.ndarray) -> np.ndarray:
-            self._check("fmi2SetTime", self._raw_set_time(comp, t))
+            self._check(a["SetTime"], self._raw_set_time(comp, t))
             xb[:] = xv.tolist()
-            self._check("fmi2SetContinuousStates", self._raw_set_x(comp, xb, self._nx))
-            self._check("fmi2GetDerivatives", self._raw_get_dx(comp, dxb, self._nx))
+            self._check(a["SetContinuousStates"], self._raw_set_x(comp, xb, self._nx))
+            self._check(a["GetDerivatives"], self._raw_get_dx(comp, dxb, self._nx))
             return np.array(dxb)
 
         for k in range(n):
@@ -544,16 +654,16 @@ class Plant:
             q = x[6:10]
             x[6:10] = q / math.sqrt(float(q @ q))
             t_end = t0 + H if k == n - 1 else t + h
-            self._check("fmi2SetTime", self._raw_set_time(comp, t_end))
+            self._check(a["SetTime"], self._raw_set_time(comp, t_end))
             xb[:] = x.tolist()
-            self._check("fmi2SetContinuousStates", self._raw_set_x(comp, xb, nx))
-            enter, _term = self._call("fmi2CompletedIntegratorStep", self._fmu.completedIntegratorStep)
+            self._check(a["SetContinuousStates"], self._raw_set_x(comp, xb, nx))
+            enter, _term = self._call(a["CompletedIntegratorStep"], self._fmu.completedIntegratorStep)
             self._read_event_indicators()
             z = list(self._z_buf)
             if enter or any((a > 0) != (b > 0) or (a >= 0) != (b >= 0) for a, b in zip(z, self._z_prev)):
                 fmu = self._fmu
-                self._call("fmi2EnterEventMode", fmu.enterEventMode)
+                self._call(a["EnterEventMode"], fmu.enterEventMode)
                 self._event_iteration()
-                self._call("fmi2EnterContinuousTimeMode", fmu.enterContinuousTimeMode)
+                self._call(a["EnterContinuousTimeMode"], fmu.enterContinuousTimeMode)
             self._z_prev = z
         self._time = t0 + H
