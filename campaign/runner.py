@@ -29,7 +29,7 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from fmu_plant import ensure_fmu
+from fmu_plant import ensure_fmu, fmi_version_of
 from mavlink_bridge.cosim import run_cosim
 from run_core.jsonio import write_json
 from run_core.scenario import build_scenario
@@ -124,7 +124,9 @@ except ImportError:  # pragma: no cover - serial mode works without dask
 
 
 class ShipFMU(_WorkerPluginBase):
-    """Worker plugin: writes the FMU bytes to ``$TMPDIR/helivs-fmu-<sha>/Helicopter.fmu`` once.
+    """Worker plugin: writes the FMU bytes to ``$TMPDIR/helivs-fmu-<sha>/Helicopter.fmu`` once
+    (under that name whatever its FMI version: fmu_plant.Plant reads the version from the
+    modelDescription).
 
     Registered with the scheduler, so workers that join later (or are restarted by their nanny
     after a crash) get it too. Concurrent workers on one host write the same file atomically.
@@ -364,12 +366,13 @@ def code_fingerprint(fmu_data: bytes | None = None) -> str:
 
 
 def prepare_out(spec: CampaignSpec, out: Path, resume: bool, fmu_data: bytes | None = None,
-                info: Callable[[str], None] | None = None) -> None:
+                info: Callable[[str], None] | None = None, fmi_version: int | None = None) -> None:
     """Create DIR and DIR/campaign.json; on resume check that DIR is this very campaign.
 
     campaign.json keeps the resolved spec, its digest and one entry per session (start time,
-    code fingerprint): a resume on changed code is allowed but warned about, since rows written
-    before and after may then differ for reasons other than the sampled values.
+    code fingerprint, FMI version of the FMU shipped): a resume on changed code (or another FMU)
+    is allowed but warned about, since rows written before and after may then differ for reasons
+    other than the sampled values.
     """
     out.mkdir(parents=True, exist_ok=True)
     meta = out / "campaign.json"
@@ -395,13 +398,15 @@ def prepare_out(spec: CampaignSpec, out: Path, resume: bool, fmu_data: bytes | N
                 log.warning(msg)
             else:
                 info(msg)
-    sessions.append({"started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "code": fp, "resume": resume})
+    sessions.append({"started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "code": fp, "resume": resume,
+                     "fmi_version": fmi_version})
     write_json(meta, {"digest": digest, "source": spec.source, "total_runs": spec.total_runs,
                        "columns": columns_of(spec), "sessions": sessions, "spec": spec.canonical()},
                default=str)
 
 
 def fmu_bytes_of(fmu_path: str | Path | None) -> tuple[Path, bytes]:
+    """The FMU to ship (default ``fmu_plant.ensure_fmu()``, the FMI 2.0 one) and its bytes."""
     if fmu_path is None:
         fmu_path = ensure_fmu()
     p = Path(fmu_path).resolve()
@@ -421,7 +426,11 @@ def run_campaign(spec: CampaignSpec, out_dir: str | Path, workers: int | None = 
     t0 = time.monotonic()
     spec.validate()
     fmu, data = fmu_bytes_of(fmu_path)
-    prepare_out(spec, out, resume, data, info)
+    try:
+        fmi_version = fmi_version_of(fmu)
+    except ValueError as exc:
+        raise CampaignError(f"the FMU to ship: {exc}") from None
+    prepare_out(spec, out, resume, data, info, fmi_version=fmi_version)
     columns = columns_of(spec)
     store, existing = open_store(out / "runs.csv", columns, resume)
     if retry_failed and any(r["status"] == "failed" for r in existing):

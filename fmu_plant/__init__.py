@@ -9,7 +9,7 @@ build and a driver for either.
 3
 """
 
-from .build import BuildError, build_fmu, ensure_fmu, fmu_file_name
+from .build import BuildError, build_fmu, ensure_fmu, fmi_version_of, fmu_file_name
 from .codegen import variables_markdown
 from .driver import FMUError, Plant, PlantState
 from .variables import INPUT_NAMES, OUTPUT_NAMES, PARAMETER_DEFAULTS, STATE_NAMES
@@ -18,6 +18,7 @@ __all__ = [
     "build_fmu",
     "ensure_fmu",
     "fmu_file_name",
+    "fmi_version_of",
     "BuildError",
     "Plant",
     "PlantState",

@@ -54,6 +54,7 @@ __all__ = [
     "build_fmu",
     "ensure_fmu",
     "fmu_file_name",
+    "fmi_version_of",
     "cache_dir",
     "sources_digest",
     "fmi_headers_dir",
@@ -86,6 +87,24 @@ def _check_version(fmi_version: int) -> int:
 def fmu_file_name(fmi_version: int = 2) -> str:
     """``Helicopter.fmu`` (FMI 2.0) or ``Helicopter3.fmu`` (FMI 3.0)."""
     return FMU_NAME if _check_version(fmi_version) == 2 else FMU3_NAME
+
+
+def fmi_version_of(fmu_path: str | os.PathLike[str]) -> int:
+    """2 or 3: the ``fmiVersion`` of the FMU's modelDescription.xml (read from the zip, nothing
+    extracted or loaded). Raises ValueError for a file that is not an FMI 2.0 / 3.0 FMU."""
+    import xml.etree.ElementTree as ET
+
+    try:
+        with zipfile.ZipFile(fmu_path) as zf:
+            root = ET.fromstring(zf.read("modelDescription.xml"))
+    except (OSError, KeyError, zipfile.BadZipFile, ET.ParseError) as exc:
+        raise ValueError(f"{fmu_path}: not an FMU ({exc})") from None
+    v = str(root.get("fmiVersion", ""))
+    if v.startswith("2."):
+        return 2
+    if v.startswith("3."):
+        return 3
+    raise ValueError(f"{fmu_path}: fmiVersion {v!r} (expected 2.0 or 3.0)")
 
 
 def inputs_of_build() -> list[Path]:

@@ -84,6 +84,9 @@ class HilConfig:
         The controller sends IBVS_DIAGNOSTICS.
     convergence_window_s : float
         Windows of the convergence verdict (first vs last).
+    fmu_path : path or None
+        The plant FMU (FMI 2.0 or 3.0) the rehearsal drives and the delay margin is computed
+        from; None = ``fmu_plant.ensure_fmu()``.
     """
 
     link: str = "udp"
@@ -107,6 +110,7 @@ class HilConfig:
     convergence_window_s: float = 3.0
     grace_s: float = 5.0
     slip_after_s: float | None = 0.02
+    fmu_path: str | None = None
 
 
 # --- link budget -----------------------------------------------------------------------------

@@ -225,7 +225,7 @@ def run_hil(scenario, out_dir: str | Path, cfg: HilConfig | None = None, progres
                 return {"transport": f"hil-{cfg.link}", "controller_exit_code": last.get("controller_exit_code"),
                         "controller_message": last.get("controller_message")}
             node.extra_at_end = at_end
-            summary = node.run(scenario, out, progress=progress)
+            summary = node.run(scenario, out, progress=progress, fmu_path=cfg.fmu_path)
     finally:
         faults.stop.set()
         if not peer_results:

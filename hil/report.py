@@ -114,9 +114,10 @@ def occlusion_checks(tr: dict, windows) -> list[dict]:
     return out
 
 
-def auto_delay_margin(scenario) -> dict:
-    """The sampled delay margin of ``scenario`` from ``stability`` (torque mode)."""
-    r = stability.analyse(scenario, paper_notes=False, periods=None, verify_delay=False)
+def auto_delay_margin(scenario, fmu_path=None) -> dict:
+    """The sampled delay margin of ``scenario`` from ``stability`` (torque mode), linearised from
+    ``fmu_path`` (default ``fmu_plant.ensure_fmu()``)."""
+    r = stability.analyse(scenario, fmu_path=fmu_path, paper_notes=False, periods=None, verify_delay=False)
     d = r.delay
     return {"delay_margin_s": float(d.get("sampled_s", d["continuous_s"])),
             "continuous_s": float(d["continuous_s"]), "frequency_rad_s": float(d.get("sampled_frequency_rad_s",
@@ -191,7 +192,7 @@ def build_report(scenario, cfg: HilConfig, summary: dict, imp: ImpairedTransport
     margin = None
     if cfg.delay_margin_s == "auto":
         try:
-            margin = auto_delay_margin(scenario) if cfg.controller_mode == "torque" else None
+            margin = auto_delay_margin(scenario, cfg.fmu_path) if cfg.controller_mode == "torque" else None
         except Exception as exc:  # noqa: BLE001 - the report stands without it
             log.warning("delay margin not computed (stability): %r", exc)
             margin = {"delay_margin_s": None, "source": f"stability failed: {exc!r}"}

@@ -37,12 +37,12 @@ from pathlib import Path
 import numpy as np
 
 from controller.types import Command
-from fmu_plant import PARAMETER_DEFAULTS, FMUError, Plant, ensure_fmu
+from fmu_plant import PARAMETER_DEFAULTS, FMUError, Plant
 from mavlink_bridge import codec
 from mavlink_bridge.link import Link
 from mavlink_bridge.onboard import FailsafeConfig, FailsafeEpisode, InverseDynamics
 from mavlink_bridge.pacer import RealtimePacer
-from run_core.direct import divergence_reason, steps_per_second
+from run_core.direct import divergence_reason, resolve_fmu, steps_per_second
 from run_core.results import RunRecorder
 from run_core.scenario import Scenario
 
@@ -129,6 +129,7 @@ class PlantNode:
         self.foreign_heartbeats = 0
         self.h = 0.0                        # control period, s (set by run)
         self.pacer: RealtimePacer | None = None   # the run's schedule (set by run)
+        self._fmi_version: int | None = None      # of the FMU the run drives (set by run)
         self.failsafe: FailsafeEpisode | None = None   # the failsafe being flown, if any
         #: optional () -> bool: False once the controller process/thread has exited (start-up only)
         self.peer_alive = None
@@ -246,7 +247,7 @@ class PlantNode:
             plots: bool = True, trajectory: bool = True) -> dict:
         """Co-simulate ``scenario``; write results to ``out_dir``; return the summary.
 
-        ``fmu_path`` (default ``fmu_plant.ensure_fmu()``), ``plots`` and ``trajectory`` as in
+        ``fmu_path`` (FMI 2.0 or 3.0; default ``fmu_plant.ensure_fmu()``), ``plots`` and ``trajectory`` as in
         run_core.direct.run_direct. In lockstep the row of step k is written while the controller
         computes step k + 1 (when its IBVS_DIAGNOSTICS arrives), so recording overlaps the other process.
         """
@@ -263,8 +264,9 @@ class PlantNode:
         self._progress, self._every = progress, steps_per_second(h)
         diverged, reason = False, "completed"
         wall0 = time.perf_counter()
+        fmu, self._fmi_version = resolve_fmu(fmu_path)
         try:
-            with Plant(fmu_path or ensure_fmu(), scenario.plant_params) as plant:
+            with Plant(fmu, scenario.plant_params) as plant:
                 diverged, reason = self._loop(plant, int(round(scenario.duration_s / h)), vehicle)
                 self._settle()
         except ControllerLost as exc:
@@ -449,7 +451,7 @@ class PlantNode:
             "transport": "mavlink", "mode": self.cfg.mode, "controller_mode": self.cfg.controller_mode,
             "wall_time_s": time.perf_counter() - wall0, "scenario": scenario.name,
             "loop_wall_time_s": None if self.loop_start is None else time.perf_counter() - self.loop_start,
-            "controller_variant": scenario.controller_cfg.variant,
+            "controller_variant": scenario.controller_cfg.variant, "fmi_version": self._fmi_version,
             "rejected_messages": self.link.rejected, "rejections": dict(self.link.rejections),
             "frames_sent": self.link.frames_sent, "frames_received": self.link.frames_received,
             "stale_setpoints": self.stale, "foreign_heartbeats": self.foreign_heartbeats,

@@ -20,11 +20,22 @@ import numpy as np
 
 from controller import make_controller
 from controller.types import Command, Measurement
-from fmu_plant import FMUError, Plant, ensure_fmu
+from fmu_plant import FMUError, Plant, ensure_fmu, fmi_version_of
 from run_core.results import RunRecorder
 
 #: Attitude beyond which a run is declared diverged (rad): the backstepping needs |phi|, |theta| < pi/2.
 ATTITUDE_LIMIT_RAD = math.radians(60.0)
+
+
+def resolve_fmu(fmu_path: str | Path | None) -> tuple[Path, int | None]:
+    """The FMU a run uses (``fmu_path``, default ``fmu_plant.ensure_fmu()``: the FMI 2.0 FMU of
+    the cache) and its FMI version (2 or 3; None if the file is not an FMU, which the Plant then
+    reports). The summary records the version as ``fmi_version``."""
+    fmu = Path(fmu_path) if fmu_path is not None else ensure_fmu()
+    try:
+        return fmu, fmi_version_of(fmu)
+    except ValueError:
+        return fmu, None
 
 
 def measurement_from_outputs(outputs: dict, t: float) -> Measurement:
@@ -107,7 +118,8 @@ def run_direct(scenario, out_dir: str | Path, progress=None, *, fmu_path: str | 
     progress : callable(t, image_error_px) or None
         Called about once per simulated second.
     fmu_path : path, optional
-        The FMU to run (default: ``fmu_plant.ensure_fmu()``, built if missing or stale).
+        The FMU to run, FMI 2.0 or 3.0 (default: ``fmu_plant.ensure_fmu()``, the FMI 2.0 FMU of
+        the cache, built if missing); ``fmi_version`` in the summary says which ran.
     plots, trajectory : bool
         Write the PNG figures / trajectory.csv (summary.json is always written).
 
@@ -117,7 +129,7 @@ def run_direct(scenario, out_dir: str | Path, progress=None, *, fmu_path: str | 
         The summary written to ``out_dir/summary.json``.
     """
 
-    fmu = Path(fmu_path) if fmu_path is not None else ensure_fmu()
+    fmu, fmi_version = resolve_fmu(fmu_path)
     h = scenario.period_s
     n_steps = int(round(scenario.duration_s / h))
     rec = RunRecorder(out_dir, scenario.targets, trajectory=trajectory)
@@ -165,7 +177,8 @@ def run_direct(scenario, out_dir: str | Path, progress=None, *, fmu_path: str | 
     finally:
         rec.close()
     extra = {"transport": "direct", "input_delay_s": delay_steps * h, "pixel_noise_px": noise.sigma, "wall_time_s": time.perf_counter() - wall0,
-             "scenario": scenario.name, "controller_variant": scenario.controller_cfg.variant}
+             "scenario": scenario.name, "controller_variant": scenario.controller_cfg.variant,
+             "fmi_version": fmi_version}
     summary = rec.finish(diverged, reason, extra, plots=plots)
     if failure is not None:
         raise failure

@@ -6,7 +6,8 @@ What it computes (docs/stability.md has the method, the choices and the numbers)
    the feature at the desired pixel y_d, trim inputs from the torque balance; closed form for the
    position, polished by Newton on the FMU and checked by residuals.
 2. The plant linearisation from the FMU's Model Exchange interface (:func:`linearize_plant`):
-   fmi2GetDirectionalDerivative gives the 13-state Jacobians (quaternion), which are reduced
+   fmi2GetDirectionalDerivative (or fmi3GetDirectionalDerivative of the FMI 3.0 FMU, the same
+   numbers) gives the 13-state Jacobians (quaternion), which are reduced
    *exactly* to a minimal 12-state model through the local chart q = q* (x) exp(delta / 2) of the
    unit quaternion at the equilibrium (delta: body-axis attitude error, rad).  Cross-checked
    against a hand-derived analytic Jacobian of eqs. 1-5 in ZYX Euler coordinates

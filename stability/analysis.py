@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from run_core.direct import resolve_fmu
 from run_core.scenario import load_scenario
 
 from .controller_lin import linearize_controller
@@ -80,6 +81,10 @@ def analyse(scenario, estimate="scenario", fmu_path=None, verify_delay: bool = T
         A Scenario or a scenario name / TOML path.
     estimate : see :func:`estimate_theta`
     fmu_path : path, optional
+        The plant FMU, FMI 2.0 or 3.0 (linearised through its Model Exchange directional
+        derivatives, fmi2GetDirectionalDerivative or fmi3GetDirectionalDerivative; default
+        ``fmu_plant.ensure_fmu()``, the FMI 2.0 FMU). Kept in the report (``fmu_path``,
+        ``fmi_version``): the nonlinear cross-checks fly the same FMU.
     verify_delay : bool
         Confirm the sampled delay margin with the exact delayed loop (two eigenvalue problems
         of ~4 margin/period states: a few seconds).
@@ -94,10 +99,11 @@ def analyse(scenario, estimate="scenario", fmu_path=None, verify_delay: bool = T
     """
     if isinstance(scenario, (str, Path)):
         scenario = load_scenario(scenario)
+    fmu, fmi_version = resolve_fmu(fmu_path)
     tm = {}
     t0 = time.perf_counter()
-    eq = find_equilibrium(scenario, fmu_path)
-    P, P13 = linearize_plant(scenario, eq, fmu_path, full=True)
+    eq = find_equilibrium(scenario, fmu)
+    P, P13 = linearize_plant(scenario, eq, fmu, full=True)
     Pa = analytic_plant(scenario.plant_params, eq)
     chk = compare_plants(P, Pa)
     ev12 = np.linalg.eigvals(P.A)
@@ -149,4 +155,5 @@ def analyse(scenario, estimate="scenario", fmu_path=None, verify_delay: bool = T
                            controller_k1_zero=lin0, closed_loop=cl, closed_loop_sampled=cld,
                            loop=L, loop_sampled=Ld, modes=mc, modes_sampled=md, margins=mar,
                            margins_sampled=mard, delay=dly, k1=k1, plant_check=chk,
-                           paper_notes=notes, periods=sweep, timings_s=tm)
+                           paper_notes=notes, periods=sweep, timings_s=tm, fmu_path=fmu,
+                           fmi_version=fmi_version)

@@ -30,6 +30,7 @@ def nonlinear_run(report: StabilityReport, duration_s: float = 30.0, k1_scale: f
 
     The controller is the one analysed (theta-hat frozen at the report's estimate, K1 x
     ``k1_scale``); ``delay_s`` is the scenario's input delay (whole periods, run_core.direct).
+    The FMU is the report's (``report.fmu_path``: the one linearised, FMI 2.0 or 3.0).
 
     Parameters
     ----------
@@ -77,7 +78,7 @@ def nonlinear_run(report: StabilityReport, duration_s: float = 30.0, k1_scale: f
     if out_dir is None:
         tmp = out_dir = tempfile.mkdtemp(prefix="helivs_stability_")
     try:
-        summary = run_direct(run_sc, out_dir)
+        summary = run_direct(run_sc, out_dir, fmu_path=report.fmu_path)
         tr = read_trajectory(Path(out_dir) / "trajectory.csv")
     finally:
         if tmp is not None:

@@ -18,7 +18,7 @@ class FMUModel:
     params : dict
         FMU parameters (e.g. ``Scenario.plant_params``).
     fmu_path : path, optional
-        Helicopter.fmu; default ``fmu_plant.ensure_fmu()``.
+        Helicopter.fmu (FMI 2.0) or Helicopter3.fmu (FMI 3.0); default ``fmu_plant.ensure_fmu()``.
 
     Use as a context manager (it owns an FMU instance).  States in :data:`FMU_STATES` order,
     inputs in :data:`PLANT_INPUTS` order.
@@ -45,7 +45,7 @@ class FMUModel:
         self._plant.set_inputs(*[float(v) for v in u])
 
     def derivatives(self, x, u) -> np.ndarray:
-        """f(x, u), shape (13,), from fmi2GetDerivatives."""
+        """f(x, u), shape (13,), from fmi2GetDerivatives / fmi3GetContinuousStateDerivatives."""
         self.set(x, u)
         return self._plant.derivatives()
 
@@ -56,11 +56,12 @@ class FMUModel:
         return np.array([y[n] for n in MEAS_NAMES])
 
     def jacobians(self, x, u):
-        """(A13, B13, C13, D13) at (x, u) from fmi2GetDirectionalDerivative.
+        """(A13, B13, C13, D13) at (x, u) from fmi2GetDirectionalDerivative (FMI 3.0:
+        fmi3GetDirectionalDerivative).
 
         Shapes (13, 13), (13, 4), (14, 13), (14, 4): d der(x) / d(x, u) and d meas / d(x, u).
         The FMU differentiates by central differences with the step cbrt(eps) max(1, |x_j|)
-        (fmi2_glue.c), i.e. a relative error ~1e-10 on these smooth functions.
+        (fmi_common.c, shared by both FMUs), i.e. a relative error ~1e-10 on these smooth functions.
         """
         self.set(x, u)
         p = self._plant

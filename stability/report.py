@@ -49,6 +49,10 @@ class StabilityReport:
         Wall time of each part of the analysis, s.
     cross_check : dict
         Filled by :func:`nonlinear_cross_check` (empty until then).
+    fmu_path : path or None
+        The plant FMU analysed (the cross-checks fly it too); None = ``fmu_plant.ensure_fmu()``.
+    fmi_version : int or None
+        Its FMI version, 2 or 3.
     """
 
     scenario: object
@@ -75,6 +79,8 @@ class StabilityReport:
     periods: list
     timings_s: dict
     cross_check: dict = field(default_factory=dict)
+    fmu_path: object = None
+    fmi_version: int | None = None
 
     @property
     def stable(self) -> bool:
@@ -133,6 +139,7 @@ def _report_json(r: StabilityReport) -> dict:
         "analysed_as": r.controller.cfg.variant,
         "estimate": _estimate_label(r.estimate),
         "period_s": r.scenario.period_s,
+        "fmi_version": r.fmi_version,
         "equilibrium": r.equilibrium.to_dict(),
         "eigenvalues": [[m["s"].real, m["s"].imag] for m in r.modes],
         "eigenvalues_sampled_z": [[m["eig"].real, m["eig"].imag] for m in r.modes_sampled],
@@ -175,7 +182,8 @@ def summary_text(r: StabilityReport) -> str:
        f"|f| = {eq.residuals['max_abs_state_derivative']:.1e}, "
        f"|dy| = {eq.residuals['pixel_error_px']:.1e} px")
     pc = r.plant_check
-    pr(f"plant: FMU directional derivatives vs analytic Jacobian: max rel. difference "
+    fmi = f" (FMI {r.fmi_version}.0)" if r.fmi_version else ""
+    pr(f"plant: FMU{fmi} directional derivatives vs analytic Jacobian: max rel. difference "
        f"{pc['max_rel']:.1e}; quaternion norm mode eigenvalue {pc['norm_mode_eigenvalue']:.1e}")
     pr("closed-loop modes (sampled loop, continuous equivalent), slowest first:")
     for m in r.modes_sampled:

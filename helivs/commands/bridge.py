@@ -9,7 +9,7 @@ from mavlink_bridge import dialect
 from mavlink_bridge.plant_node import PlantNode, PlantNodeConfig
 from run_core.scenario import load_scenario
 
-from .common import add_link_options, id_pair, open_link, setup_logging
+from .common import add_fmi_option, add_link_options, fmu_for, id_pair, open_link, setup_logging
 
 
 def add_parser(sub) -> None:
@@ -32,6 +32,7 @@ def add_parser(sub) -> None:
                    help="failsafe timeout (default: 1 s wall clock in lockstep, 0.1 s age in realtime)")
     p.add_argument("--startup-timeout", type=float, default=60.0, metavar="S",
                    help="longest wait for the controller's first setpoint (default: %(default)s)")
+    add_fmi_option(p, "the plant node")
     add_link_options(p, sysid=1, compid=dialect.load().MAV_COMP_ID_AUTOPILOT1)
     p.set_defaults(func=_run)
 
@@ -39,12 +40,13 @@ def add_parser(sub) -> None:
 def _run(args: argparse.Namespace) -> int:
     setup_logging()
     scenario = load_scenario(args.scenario, duration_s=args.duration)
+    fmu = fmu_for(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = PlantNodeConfig(mode=args.mode, controller_mode=args.controller_mode,
                           controller_ids=args.controller_ids,
                           setpoint_timeout_s=args.setpoint_timeout, startup_timeout_s=args.startup_timeout)
     with open_link(args, out / "link.tlog") as link:
-        summary = PlantNode(link, cfg).run(scenario, out)
+        summary = PlantNode(link, cfg).run(scenario, out, fmu_path=fmu)
     print(json.dumps(summary, indent=2))
     return 1 if summary["diverged"] else 0

@@ -11,6 +11,7 @@ from campaign.report import write_report
 from campaign.runner import run_campaign
 from campaign.spec import CampaignError, load_campaign
 from campaign.store import StoreError
+from fmu_plant import BuildError, ensure_fmu
 from mavlink_bridge.cosim import run_cosim
 from run_core.scenario import build_scenario
 
@@ -55,6 +56,7 @@ examples:
   helivs campaign campaigns/robustness.toml --out runs/robustness --scheduler tcp://10.0.0.5:8786
   helivs campaign campaigns/robustness.toml --out runs/robustness --report-only
   helivs campaign campaigns/robustness.toml --out runs/robustness --only robust/00042
+  helivs campaign campaigns/smoke.toml --out runs/smoke-fmi3 --fmi 3   # on the FMI 3.0 FMU
 exit status: 0 all runs recorded, 1 some run failed (raised), 2 bad usage or campaign file,
 130 interrupted (rerun with --resume).
 """
@@ -84,8 +86,12 @@ def add_parser(sub) -> None:
     p.add_argument("--runs", type=int, metavar="N", help="override runs per variant and grid cell")
     p.add_argument("--duration", type=float, metavar="S", help="override run.duration_s (simulated seconds)")
     p.add_argument("--seed", type=int, help="override the campaign seed")
-    p.add_argument("--fmu", metavar="PATH", help="FMU to ship to the workers (default: build it if needed, "
-                                                 "fmu_plant.ensure_fmu())")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--fmu", metavar="PATH", help="FMU (FMI 2.0 or 3.0) to ship to the workers (default: the "
+                                                     "--fmi one of the FMU cache, built if needed)")
+    which.add_argument("--fmi", type=int, choices=(2, 3), default=None,
+                       help="FMI version of the plant FMU shipped to the workers: 2 (Helicopter.fmu) or 3 "
+                            "(Helicopter3.fmu), fmu_plant.ensure_fmu(fmi_version=...) (default: 2)")
     p.add_argument("--report-only", action="store_true", help="only (re)write DIR/report.md from DIR/runs.csv")
     p.add_argument("--no-report", action="store_true", help="do not write the report at the end")
     p.add_argument("--only", metavar="VARIANT/INDEX",
@@ -97,7 +103,12 @@ def add_parser(sub) -> None:
     p.set_defaults(func=_run)
 
 
-def _only(spec, out: Path, run_id: str) -> int:
+def _fmu(args: argparse.Namespace) -> Path:
+    """--fmu as given, else the cache's FMU of --fmi (built if needed)."""
+    return Path(args.fmu) if args.fmu else ensure_fmu(fmi_version=args.fmi or 2)
+
+
+def _only(spec, out: Path, run_id: str, fmu: Path) -> int:
 
     try:
         variant, index = run_id.split("/")
@@ -108,7 +119,7 @@ def _only(spec, out: Path, run_id: str) -> int:
     dest = out / "rerun" / f"{task.variant}-{task.index:05d}"
     print(json.dumps({"run_id": task.run_id, "values": task.values}, default=str), file=sys.stderr)
     scenario = build_scenario(task.doc, source=f"campaign {task.run_id}")
-    summary = run_cosim(scenario, dest, transport=task.transport)
+    summary = run_cosim(scenario, dest, transport=task.transport, fmu_path=fmu)
     print(json.dumps(summary, indent=2, default=str))
     print(f"results in {dest}/", file=sys.stderr)
     return 0
@@ -133,7 +144,7 @@ def _run(args: argparse.Namespace) -> int:
                                   "values": t.values}, default=str))
             return 0
         if args.only:
-            return _only(spec, out, args.only)
+            return _only(spec, out, args.only, _fmu(args))
         if args.report_only:
             if not (out / "runs.csv").exists():
                 print(f"error: {out}/runs.csv does not exist", file=sys.stderr)
@@ -147,9 +158,9 @@ def _run(args: argparse.Namespace) -> int:
             print("error: --workers must be >= 0", file=sys.stderr)
             return 2
         res = run_campaign(spec, out, workers=args.workers, scheduler=args.scheduler, resume=args.resume,
-                           fmu_path=args.fmu, progress=not args.quiet, report=not args.no_report, info=info,
+                           fmu_path=_fmu(args), progress=not args.quiet, report=not args.no_report, info=info,
                            retry_failed=args.retry_failed)
-    except (CampaignError, StoreError) as exc:
+    except (CampaignError, StoreError, BuildError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

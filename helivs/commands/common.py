@@ -1,4 +1,5 @@
-"""Pieces shared by the subcommands: link options, the progress line, logging, id pairs."""
+"""Pieces shared by the subcommands: link options, the FMI version option, the progress line,
+logging, id pairs."""
 from __future__ import annotations
 
 import argparse
@@ -6,6 +7,7 @@ import logging
 import sys
 from pathlib import Path
 
+from fmu_plant import ensure_fmu
 from mavlink_bridge.link import KEY_ENV, Link, LinkConfig, load_key
 from mavlink_bridge.transport import open_transport
 
@@ -21,6 +23,19 @@ def setup_logging(level: int = logging.INFO) -> None:
 def progress_line(t: float, err: float) -> None:
     """The one-line progress display of long runs (stderr)."""
     print(f"\r  t = {t:7.2f} s   |dy| = {err:9.3f} px", end="", file=sys.stderr, flush=True)
+
+
+def add_fmi_option(p: argparse.ArgumentParser, what: str = "the run") -> None:
+    """Add ``--fmi 2|3``: which FMU of the plant ``what`` drives (default 2)."""
+    p.add_argument("--fmi", type=int, choices=(2, 3), default=2,
+                   help=f"FMI version of the plant FMU {what} drives: 2 (Helicopter.fmu) or 3 "
+                        f"(Helicopter3.fmu), both built on demand into the FMU cache (default: 2)")
+
+
+def fmu_for(args: argparse.Namespace) -> Path:
+    """The FMU of ``args.fmi`` (``fmu_plant.ensure_fmu(fmi_version=...)``: the cache, built if
+    missing). Raises fmu_plant.BuildError when it cannot be built."""
+    return ensure_fmu(fmi_version=args.fmi)
 
 
 def id_pair(text: str) -> tuple[int, int]:

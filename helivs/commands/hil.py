@@ -5,6 +5,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from fmu_plant import BuildError
 from hil.config import Fault, HilConfig, HilError, budget_report
 from hil.impair import ImpairSpec, SpecError, parse_time
 from hil.rehearsal import run_hil
@@ -12,7 +13,7 @@ from hil.report import summary_text
 from mavlink_bridge.link import load_key
 from run_core.scenario import ScenarioError, load_scenario
 
-from .common import add_signing_options, progress_line, setup_logging
+from .common import add_fmi_option, add_signing_options, fmu_for, progress_line, setup_logging
 
 EXIT_OK, EXIT_DIVERGED, EXIT_USAGE = 0, 1, 2
 
@@ -88,6 +89,7 @@ exit status: 0 completed, 1 diverged or ended in the failsafe, 2 refused (option
     p.add_argument("--allow-overload", action="store_true",
                    help="start even if the message rates exceed the link (default: refuse)")
     p.add_argument("--budget-only", action="store_true", help="print the link budget and exit")
+    add_fmi_option(p, "the rehearsal (and the auto delay margin)")
     add_signing_options(p)
     p.add_argument("-q", "--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=_run)
@@ -131,10 +133,11 @@ def _run(args: argparse.Namespace) -> int:
             if bud["verdict"]:
                 print(("REFUSED: " if not bud["fits"] else "WARNING: ") + bud["verdict"])
             return EXIT_OK if bud["fits"] else EXIT_USAGE
+        cfg.fmu_path = str(fmu_for(args))
         out = Path(args.out or f"runs/hil-{scenario.name}")
         print(budget_report(scenario, cfg)["table"], file=sys.stderr)
         report = run_hil(scenario, out, cfg, progress=None if args.quiet else progress_line)
-    except (HilError, ScenarioError) as exc:
+    except (HilError, ScenarioError, BuildError) as exc:
         print(f"helivs hil: {exc}", file=sys.stderr)
         return EXIT_USAGE
     if not args.quiet:

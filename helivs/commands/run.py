@@ -6,11 +6,11 @@ import json
 import sys
 from pathlib import Path
 
-from fmu_plant import FMUError
+from fmu_plant import BuildError, FMUError
 from mavlink_bridge.cosim import run_cosim
 from run_core.scenario import ScenarioError, load_scenario
 
-from .common import progress_line
+from .common import add_fmi_option, fmu_for, progress_line
 
 DEFAULT_SCENARIO = "paper"
 
@@ -28,6 +28,7 @@ def add_parser(sub) -> None:
                    help="thrust+torque setpoints (paper) or body rates+thrust (autopilot style)")
     r.add_argument("--out", metavar="DIR", help="result folder (default: runs/<scenario name>)")
     r.add_argument("--duration", type=float, metavar="S", help="override the scenario duration, s")
+    add_fmi_option(r)
     r.add_argument("-q", "--quiet", action="store_true", help="no progress line")
     r.set_defaults(func=_run)
 
@@ -42,11 +43,16 @@ def _run(args: argparse.Namespace) -> int:
         print("helivs run: rate mode needs the plant node's body-rate loop (an autopilot's job); "
               "use a MAVLink transport (udp, serial, memory)", file=sys.stderr)
         return 2
+    try:
+        fmu = fmu_for(args)
+    except BuildError as exc:
+        print(f"helivs run: {exc}", file=sys.stderr)
+        return 2
     out = Path(args.out or f"runs/{scenario.name}")
     progress = None if args.quiet else progress_line
     try:
         summary = run_cosim(scenario, out, transport=args.transport, mode=args.mode,
-                            controller_mode=args.controller_mode, progress=progress)
+                            controller_mode=args.controller_mode, progress=progress, fmu_path=fmu)
     except FMUError as exc:
         print(f"\nhelivs run: the plant refused the scenario: {exc} (summary in {out}/)", file=sys.stderr)
         return 2

@@ -10,6 +10,8 @@ from run_core.jsonio import write_json
 from run_core.scenario import load_scenario
 from stability import analyse, nonlinear_cross_check, summary_text, write_plots
 
+from .common import add_fmi_option, fmu_for
+
 
 def _parse_estimate(text: str):
     if text in ("scenario", "true"):
@@ -37,7 +39,8 @@ def add_parser(sub) -> None:
         epilog="examples:\n"
                "  helivs stability                         # paper scenario, its estimate\n"
                "  helivs stability paper-true --json s.json --plots figs/\n"
-               "  helivs stability paper --estimate 1.3 --no-cross-check\n\n"
+               "  helivs stability paper --estimate 1.3 --no-cross-check\n"
+               "  helivs stability paper --fmi 3           # the FMI 3.0 FMU\n\n"
                "Exit status: 0 if the sampled closed loop is stable and every cross-check\n"
                "agrees, 1 otherwise, 2 on errors.  See docs/stability.md.")
     p.add_argument("scenario", nargs="?", default="paper",
@@ -57,6 +60,7 @@ def add_parser(sub) -> None:
     p.add_argument("--no-verify-delay", action="store_true",
                    help="skip the confirmation of the sampled delay margin by the exact "
                         "delayed loop (saves a few seconds)")
+    add_fmi_option(p, "the analysis (linearisation and cross-checks)")
     p.set_defaults(func=_run)
 
 
@@ -64,7 +68,7 @@ def _run(args: argparse.Namespace) -> int:
     """Exit 0 if the sampled loop is stable and every cross-check agrees, 1 otherwise, 2 on errors."""
     try:
         scenario = load_scenario(args.scenario)
-        rep = analyse(scenario, args.estimate, verify_delay=not args.no_verify_delay)
+        rep = analyse(scenario, args.estimate, fmu_path=fmu_for(args), verify_delay=not args.no_verify_delay)
         if not args.no_cross_check:
             if rep.stable:
                 nonlinear_cross_check(rep, args.cross_check_duration, out_dir=args.runs_dir)

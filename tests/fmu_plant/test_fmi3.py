@@ -65,6 +65,7 @@ def test_build_names_and_contents(fmus: dict[int, str]) -> None:
         fmu_file_name(1)
     assert Path(fmus[2]).name == "Helicopter.fmu" and Path(fmus[3]).name == "Helicopter3.fmu"
     assert Path(fmus[2]).parent == Path(fmus[3]).parent  # side by side in the one cache folder
+    assert fmu_plant.fmi_version_of(fmus[2]) == 2 and fmu_plant.fmi_version_of(fmus[3]) == 3
     with zipfile.ZipFile(fmus[3]) as zf:
         names = set(zf.namelist())
         bd = zf.read("sources/buildDescription.xml").decode()
@@ -700,6 +701,11 @@ def test_two_instances_do_not_interfere(fmu3: str) -> None:
         assert np.array(yb).tobytes() == rb.tobytes()
 
 
-def test_package_api() -> None:
+def test_package_api(tmp_path: Path) -> None:
     assert fmu_plant.fmu_file_name is fmu_file_name
+    not_an_fmu = tmp_path / "x.fmu"
+    not_an_fmu.write_bytes(b"PK but not really")
+    for bad in (not_an_fmu, tmp_path / "missing.fmu"):
+        with pytest.raises(ValueError, match="not an FMU"):
+            fmu_plant.fmi_version_of(bad)
     assert [v.vr for v in FMI3_EXTRA_VARIABLES] == list(range(len(VARIABLES), len(VARIABLES) + 6))
