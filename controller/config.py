@@ -120,6 +120,17 @@ class RobustOptions:
     k_img : 1/s image-to-velocity gain; v_max : m/s speed cap of the reference;
     filter_w : rad/s corner of the third-order reference filter; derotate : use the virtual
     level camera; adapt : run the eq. 37 estimator (per-parameter Lambda) inside the variant.
+    image_integral_s : s, integral time T_i of a PI image loop, r = -k G (e + (1/T_i) int e dt)
+        (0 = off, proportional only): removes the constant image offset a biased velocity
+        estimate leaves (e = b / (k * m per px)); the integral stops while the reference is
+        saturated at v_max (anti-windup).
+    derotate_track_s : s, time constant tau of the reference tilt the de-rotation is relative to
+        (0 = off: relative to level): a first-order low-pass of the measured roll and pitch, so a
+        constant attitude-estimate bias does not move the fixed point off y = y_d, while tilting
+        faster than tau is still de-rotated.
+    bias_gate_px : px, both act only while the virtual image error is below this (the final
+        approach, where the vehicle is nearly at rest and level): the transient neither winds the
+        integral up nor moves the tilt reference.
     """
 
     k_img: float = 0.15
@@ -127,6 +138,9 @@ class RobustOptions:
     filter_w: float = 1.0
     derotate: bool = True
     adapt: bool = False
+    image_integral_s: float = 0.0
+    derotate_track_s: float = 0.0
+    bias_gate_px: float = 5.0
 
 
 @dataclass

@@ -49,11 +49,16 @@ import math
 import numpy as np
 
 from . import estimator as est
-from .backstepping import Chain, _mtv, _mv, rate_law, torque_law
+from .backstepping import Chain, _mtv, _mv, euler_to_R_list, rate_law, torque_law
 from .paper import PaperController
 from .types import Command, Measurement
 
 _Z3 = np.zeros(3)
+
+
+def cfg_tracks(cfg) -> bool:
+    """Whether the de-rotation tracks a reference tilt (RobustOptions.derotate_track_s > 0)."""
+    return cfg.robust.derotate and cfg.robust.derotate_track_s > 0.0
 
 
 class RobustController(PaperController):
@@ -72,6 +77,12 @@ class RobustController(PaperController):
         self.f = [(0.0, 0.0, 0.0)] * 3                      # r_f, r_f', r_f'' (NED, floats)
         self.f3 = (0.0, 0.0, 0.0)
         self._cam_version = None
+        self.ie = (0.0, 0.0)            # integral of the virtual image error, px s (image_integral_s)
+        self._e = (math.inf, math.inf)  # the last virtual image error, px, and whether it may integrate
+        self._e_integrates = False
+        self._tilt = (0.0, 0.0)         # the last measured roll, pitch, rad
+        #: (phi, theta) the de-rotation is relative to, rad: level until the final approach
+        self.tilt_ref = (0.0, 0.0) if cfg_tracks(self.cfg) else None
 
     def _integrate(self, dt: float):
         super()._integrate(dt)
@@ -82,6 +93,13 @@ class RobustController(PaperController):
                   tuple(f2[i] + dt * f3[i] for i in range(3))]
         if self.adapt:
             self._cam_version = None
+        ro = self.cfg.robust
+        near = math.hypot(*self._e) < ro.bias_gate_px
+        if ro.image_integral_s > 0.0 and self._e_integrates and near:
+            self.ie = (self.ie[0] + dt * self._e[0], self.ie[1] + dt * self._e[1])
+        if ro.derotate_track_s > 0.0 and near and not self.feature_lost:
+            a = min(1.0, dt / ro.derotate_track_s)
+            self.tilt_ref = tuple(r + a * (m - r) for r, m in zip(self.tilt_ref, self._tilt))
 
     def _camera_lists(self):
         """N-hat pieces as nested float lists, recomputed only when theta-hat changes."""
@@ -104,6 +122,8 @@ class RobustController(PaperController):
         if ro.derotate:
             q = _mv(self._N3inv, (y0, y1, 1.0))                       # N3^-1 [y; 1]
             q = _mtv(Rp, _mv(Rl, q))                                  # R_tilt = Rz^T R
+            if self.tilt_ref is not None:                             # relative to the reference tilt
+                q = _mtv(euler_to_R_list(self.tilt_ref[0], self.tilt_ref[1], 0.0), q)
             hv = _mv(N3, q)
             yv0, yv1 = hv[0] / hv[2], hv[1] / hv[2]
         else:
@@ -119,9 +139,13 @@ class RobustController(PaperController):
                 Rp[0][a] * x0 + Rp[1][a] * x1 + Rp[2][a] * x2)
         yd = self.cfg.targets.y_d
         e0, e1 = yv0 - float(yd[0]), yv1 - float(yd[1])
+        self._e = (e0, e1)
+        if ro.image_integral_s > 0.0:                                 # PI image loop
+            e0, e1 = e0 + self.ie[0] / ro.image_integral_s, e1 + self.ie[1] / ro.image_integral_s
         g = -ro.k_img * cz / (a00 * a11 - a01 * a10)
         r0, r1 = g * (a11 * e0 - a01 * e1), g * (-a10 * e0 + a00 * e1)
         spd = math.hypot(r0, r1)
+        self._e_integrates = spd <= ro.v_max                          # anti-windup: not while saturated
         if spd > ro.v_max:
             r0, r1 = r0 * ro.v_max / spd, r1 * ro.v_max / spd
         return (cp * r0 - sp * r1, sp * r0 + cp * r1, 0.0), (yv0, yv1)
@@ -129,11 +153,14 @@ class RobustController(PaperController):
     def step(self, t: float, meas: Measurement) -> Command:
         """One control period (see PaperController.step)."""
         xi, v, euler, w, y, Rl, R = self._read(t, meas)
+        if self.tilt_ref is not None:
+            self._tilt = (float(euler[0]), float(euler[1]))
         if self.adapt and meas.pixel is not None and self.store.maybe_store(t, R, xi, y):
             self._cache_key = None
         r, yv = self._reference(Rl, xi, y, float(euler[2]))
         if self.feature_lost:                                 # hold: zero velocity reference
             r = (0.0, 0.0, 0.0)
+            self._e_integrates = False
         wf = self.cfg.robust.filter_w
         w3, w2 = wf ** 3, 3.0 * wf * wf
         f0, f1, f2 = self.f
