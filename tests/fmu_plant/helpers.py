@@ -87,3 +87,18 @@ def wiggle(k: int) -> tuple[float, float, float, float]:
 # --- build, packaging, FMI compliance -----------------------------------------------------------
 
 
+
+
+def rejected(log: list[str], call) -> str:  # noqa: ANN001
+    """Run the raw FMI ``call``; assert it returned fmi2Error / fmi3Error (3) and logged; return
+    the last log message."""
+    from fmpy.fmi1 import FMICallException
+
+    del log[:]
+    try:
+        status = call()
+    except FMICallException as e:
+        status = e.status
+    assert status == 3  # fmi2Error / fmi3Error
+    assert log, "an error must be logged"
+    return log[-1]

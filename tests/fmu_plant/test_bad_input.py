@@ -20,7 +20,7 @@ from tests.fmu_plant.helpers import *  # noqa: F403 - reference math and constan
     [((math.nan, 0, 0, 0), "u"), ((0, math.inf, 0, 0), "tau_x"), ((0, 0, -math.inf, 0), "tau_y"),
      ((0, 0, 0, math.nan), "tau_z")],
 )  # fmt: skip
-def test_non_finite_inputs_rejected(fmu: str, inputs, name: str) -> None:  # noqa: ANN001
+def test_non_finite_inputsrejected(fmu: str, inputs, name: str) -> None:  # noqa: ANN001
     with Plant(fmu) as p:
         p.set_inputs(1.0, 0.1, 0.2, 0.3)
         with pytest.raises(FMUError, match=rf"\b{name}\b.*not finite") as ei:
@@ -56,14 +56,14 @@ S2 = math.sqrt(0.5)
         ({"r0": 2e3}, r"body rate"),
     ],
 )
-def test_bad_parameters_rejected(fmu: str, params: dict, pattern: str) -> None:
+def test_bad_parametersrejected(fmu: str, params: dict, pattern: str) -> None:
     with pytest.raises(FMUError, match=pattern) as ei:
         Plant(fmu, params=params)
     assert ei.value.function == "fmi2ExitInitializationMode" and ei.value.status == 3
 
 
 @pytest.mark.parametrize("name, value", [("g", math.nan), ("m", math.inf), ("Rc_33", math.nan), ("feat_x", -math.inf)])
-def test_non_finite_parameters_rejected(fmu: str, name: str, value: float) -> None:
+def test_non_finite_parametersrejected(fmu: str, name: str, value: float) -> None:
     with pytest.raises(FMUError, match=rf"\b{name}\b.*not finite") as ei:
         Plant(fmu, params={name: value})
     assert ei.value.function == "fmi2SetReal"
@@ -87,7 +87,7 @@ def test_rc_within_tolerance_accepted(fmu: str) -> None:
     "inputs, pattern",
     [((0.0, 5e4, 0.0, 0.0), r"body rate \|\(p, q, r\)\|"), ((2e6, 0.0, 0.0, 0.0), r"speed \|\(vx, vy, vz\)\|")],
 )
-def test_diverging_state_rejected(fmu: str, inputs, pattern: str) -> None:  # noqa: ANN001
+def test_diverging_staterejected(fmu: str, inputs, pattern: str) -> None:  # noqa: ANN001
     with Plant(fmu, params={"c1": 0.0, "c2": 0.0}) as p:
         run(p, 3, 0.002, (M * G, 0, 0, 0))
         before = p.outputs()
@@ -111,7 +111,7 @@ def test_diverging_state_rejected(fmu: str, inputs, pattern: str) -> None:  # no
         p.do_step(0.01)
 
 
-def test_me_non_finite_state_rejected(fmu: str) -> None:
+def test_me_non_finite_staterejected(fmu: str) -> None:
     with Plant(fmu, interface="me") as p:
         x = p.continuous_states()
         x[4] = math.nan
@@ -148,17 +148,6 @@ def _raw(fmu: str, kind: str = "cs"):  # noqa: ANN202
     return f, log, vr
 
 
-def _rejected(log: list[str], call) -> str:  # noqa: ANN001
-    from fmpy.fmi1 import FMICallException
-
-    del log[:]
-    try:
-        status = call()
-    except FMICallException as e:
-        status = e.status
-    assert status == 3  # fmi2Error
-    assert log, "an error must be logged"
-    return log[-1]
 
 
 def _sym(f, name: str, *args):  # noqa: ANN001, ANN002, ANN202
@@ -173,32 +162,32 @@ def _sym(f, name: str, *args):  # noqa: ANN001, ANN002, ANN202
 def test_wrong_state_calls_rejected_cs(fmu: str) -> None:
     f, log, vr = _raw(fmu, "cs")
     try:
-        assert "illegal call in state Instantiated" in _rejected(log, lambda: f.doStep(0.0, 0.002))
-        assert "illegal call" in _rejected(log, lambda: f.getReal([vr["z"]]))
-        assert "illegal call" in _rejected(log, f.exitInitializationMode)
+        assert "illegal call in state Instantiated" in rejected(log, lambda: f.doStep(0.0, 0.002))
+        assert "illegal call" in rejected(log, lambda: f.getReal([vr["z"]]))
+        assert "illegal call" in rejected(log, f.exitInitializationMode)
         f.setupExperiment(startTime=0.0)
         f.setReal([vr["m"]], [5.0])  # parameters may be set before initialisation
         f.enterInitializationMode()
-        assert "illegal call" in _rejected(log, f.enterInitializationMode)
-        assert "illegal call" in _rejected(log, lambda: f.setupExperiment(startTime=0.0))
-        assert "illegal call in state InitializationMode" in _rejected(log, lambda: f.doStep(0.0, 0.002))
+        assert "illegal call" in rejected(log, f.enterInitializationMode)
+        assert "illegal call" in rejected(log, lambda: f.setupExperiment(startTime=0.0))
+        assert "illegal call in state InitializationMode" in rejected(log, lambda: f.doStep(0.0, 0.002))
         f.setReal([vr["m"]], [4.5])  # ... and in initialization mode
         f.exitInitializationMode()
-        assert "m is fixed" in _rejected(log, lambda: f.setReal([vr["m"]], [5.0]))
-        assert "read only" in _rejected(log, lambda: f.setReal([vr["z"]], [0.0]))
-        assert "read only" in _rejected(log, lambda: f.setBoolean([vr["visible"]], [True]))
-        assert "not the value reference" in _rejected(log, lambda: f.getReal([99999]))
+        assert "m is fixed" in rejected(log, lambda: f.setReal([vr["m"]], [5.0]))
+        assert "read only" in rejected(log, lambda: f.setReal([vr["z"]], [0.0]))
+        assert "read only" in rejected(log, lambda: f.setBoolean([vr["visible"]], [True]))
+        assert "not the value reference" in rejected(log, lambda: f.getReal([99999]))
         # an ME function on a CS instance: StepComplete is no ME state
-        assert "illegal call in state StepComplete" in _rejected(log, lambda: _sym(f, "fmi2EnterEventMode"))
-        assert "currentCommunicationPoint" in _rejected(log, lambda: f.doStep(1.0, 0.002))
-        assert "invalid" in _rejected(log, lambda: f.doStep(0.0, -0.002))
+        assert "illegal call in state StepComplete" in rejected(log, lambda: _sym(f, "fmi2EnterEventMode"))
+        assert "currentCommunicationPoint" in rejected(log, lambda: f.doStep(1.0, 0.002))
+        assert "invalid" in rejected(log, lambda: f.doStep(0.0, -0.002))
         f.doStep(0.0, 0.002)
         assert f.getReal([vr["m"]]) == [4.5]
         f.terminate()
-        assert "illegal call in state Terminated" in _rejected(log, lambda: f.doStep(0.002, 0.002))
+        assert "illegal call in state Terminated" in rejected(log, lambda: f.doStep(0.002, 0.002))
         assert f.getReal([vr["z"]])[0] > -55.0  # getting is still allowed
         f.reset()
-        assert "illegal call" in _rejected(log, lambda: f.getReal([vr["z"]]))  # back to Instantiated
+        assert "illegal call" in rejected(log, lambda: f.getReal([vr["z"]]))  # back to Instantiated
     finally:
         f.freeInstance()
 
@@ -210,22 +199,22 @@ def test_wrong_state_calls_rejected_me(fmu: str) -> None:
     try:
         x = (ctypes.c_double * 13)()
         f.setupExperiment(startTime=0.0)
-        assert "illegal call" in _rejected(log, f.enterContinuousTimeMode)
+        assert "illegal call" in rejected(log, f.enterContinuousTimeMode)
         f.enterInitializationMode()
         f.exitInitializationMode()  # -> EventMode
-        assert "illegal call in state EventMode" in _rejected(log, lambda: f.setContinuousStates(x, 13))
-        assert "illegal call" in _rejected(log, lambda: f.completedIntegratorStep())
-        assert "illegal call in state EventMode" in _rejected(
+        assert "illegal call in state EventMode" in rejected(log, lambda: f.setContinuousStates(x, 13))
+        assert "illegal call" in rejected(log, lambda: f.completedIntegratorStep())
+        assert "illegal call in state EventMode" in rejected(
             log, lambda: _sym(f, "fmi2DoStep", ctypes.c_double(0.0), ctypes.c_double(0.1), ctypes.c_int(1))
         )
         f.newDiscreteStates()
         f.enterContinuousTimeMode()
-        assert "illegal call in state ContinuousTimeMode" in _rejected(log, f.newDiscreteStates)
-        assert "m is fixed" in _rejected(log, lambda: f.setReal([vr["m"]], [1.0]))
+        assert "illegal call in state ContinuousTimeMode" in rejected(log, f.newDiscreteStates)
+        assert "m is fixed" in rejected(log, lambda: f.setReal([vr["m"]], [1.0]))
         f.getContinuousStates(x, 13)
         assert x[2] == -55.0 and x[6] == 1.0
         f.setContinuousStates(x, 13)
-        assert "nx = 12" in _rejected(log, lambda: f.setContinuousStates(x, 12))
+        assert "nx = 12" in rejected(log, lambda: f.setContinuousStates(x, 12))
         f.terminate()
     finally:
         f.freeInstance()

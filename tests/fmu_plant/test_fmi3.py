@@ -34,7 +34,7 @@ from fmu_plant import (
 )
 from fmu_plant.variables import FMI3_EXTRA_VARIABLES, VARIABLES
 
-from tests.fmu_plant.helpers import REAL_OUT, G, M, P, wiggle
+from tests.fmu_plant.helpers import REAL_OUT, G, M, P, rejected, wiggle
 
 
 @pytest.fixture(scope="module")
@@ -500,17 +500,6 @@ def _raw3(fmu: str, kind: str = "cs", **instantiate_kw):  # noqa: ANN202
     return f, log, vr
 
 
-def _rejected(log: list[str], call) -> str:  # noqa: ANN001
-    from fmpy.fmi1 import FMICallException
-
-    del log[:]
-    try:
-        status = call()
-    except FMICallException as e:
-        status = e.status
-    assert status == 3  # fmi3Error
-    assert log, "an error must be logged"
-    return log[-1]
 
 
 def test_adjoint_derivatives(fmu3: str) -> None:
@@ -530,8 +519,8 @@ def test_adjoint_derivatives(fmu3: str) -> None:
             e = [0.0] * len(unknowns)
             e[i] = 1.0
             assert f.getAdjointDerivative(unknowns, knowns, e, nSensitivity=len(knowns)) == list(J[i])
-        assert "nSeed" in _rejected(log, lambda: f.getAdjointDerivative(unknowns, knowns, [1.0], nSensitivity=len(knowns)))
-        assert "not a Real output" in _rejected(log, lambda: f.getAdjointDerivative([vr["m"]], knowns, [1.0], nSensitivity=len(knowns)))
+        assert "nSeed" in rejected(log, lambda: f.getAdjointDerivative(unknowns, knowns, [1.0], nSensitivity=len(knowns)))
+        assert "not a Real output" in rejected(log, lambda: f.getAdjointDerivative([vr["m"]], knowns, [1.0], nSensitivity=len(knowns)))
     finally:
         f.freeInstance()
 
@@ -549,48 +538,48 @@ def _sym(f, name: str, *args):  # noqa: ANN001, ANN002, ANN202
 def test_state_machine_cs(fmu3: str) -> None:
     f, log, vr = _raw3(fmu3, "cs")
     try:
-        assert "illegal call in state Instantiated (FMI 3.0 state machine)" in _rejected(log, lambda: f.doStep(0.0, 0.002))
-        assert "illegal call" in _rejected(log, lambda: f.getFloat64([vr["z"]]))
-        assert "illegal call" in _rejected(log, f.exitInitializationMode)
-        assert "stopTime" in _rejected(log, lambda: f.enterInitializationMode(startTime=1.0, stopTime=0.5))
+        assert "illegal call in state Instantiated (FMI 3.0 state machine)" in rejected(log, lambda: f.doStep(0.0, 0.002))
+        assert "illegal call" in rejected(log, lambda: f.getFloat64([vr["z"]]))
+        assert "illegal call" in rejected(log, f.exitInitializationMode)
+        assert "stopTime" in rejected(log, lambda: f.enterInitializationMode(startTime=1.0, stopTime=0.5))
         f.setFloat64([vr["m"]], [5.0])  # parameters may be set before initialisation
         f.enterInitializationMode(startTime=0.0)
-        assert "illegal call" in _rejected(log, lambda: f.enterInitializationMode(startTime=0.0))
-        assert "illegal call in state InitializationMode" in _rejected(log, lambda: f.doStep(0.0, 0.002))
+        assert "illegal call" in rejected(log, lambda: f.enterInitializationMode(startTime=0.0))
+        assert "illegal call in state InitializationMode" in rejected(log, lambda: f.doStep(0.0, 0.002))
         assert f.getFloat64([vr["m"], vr["time"]]) == [5.0, 0.0]
         f.setFloat64([vr["m"]], [4.5])
         f.exitInitializationMode()  # -> StepMode (hasEventMode = false)
-        assert "m is fixed" in _rejected(log, lambda: f.setFloat64([vr["m"]], [5.0]))
+        assert "m is fixed" in rejected(log, lambda: f.setFloat64([vr["m"]], [5.0]))
         assert "fmi3ExitInitializationMode" in log[-1]
-        assert "read only" in _rejected(log, lambda: f.setFloat64([vr["z"]], [0.0]))
-        assert "read only" in _rejected(log, lambda: f.setBoolean([vr["visible"]], [True]))
-        assert "not the value reference of a Float64" in _rejected(log, lambda: f.getFloat64([99999]))
-        assert "not the value reference of a Boolean" in _rejected(log, lambda: f.getBoolean([vr["z"]]))
-        assert "nValues" in _rejected(log, lambda: f.getFloat64([vr["z"]], nValues=2))
+        assert "read only" in rejected(log, lambda: f.setFloat64([vr["z"]], [0.0]))
+        assert "read only" in rejected(log, lambda: f.setBoolean([vr["visible"]], [True]))
+        assert "not the value reference of a Float64" in rejected(log, lambda: f.getFloat64([99999]))
+        assert "not the value reference of a Boolean" in rejected(log, lambda: f.getBoolean([vr["z"]]))
+        assert "nValues" in rejected(log, lambda: f.getFloat64([vr["z"]], nValues=2))
         # ME / event-mode functions on a CS instance
-        assert "illegal call in state StepMode" in _rejected(log, f.enterEventMode)
-        assert "illegal call in state StepMode" in _rejected(log, f.enterStepMode)
-        assert "illegal call in state StepMode" in _rejected(log, f.updateDiscreteStates)
-        assert "currentCommunicationPoint" in _rejected(log, lambda: f.doStep(1.0, 0.002))
-        assert "invalid" in _rejected(log, lambda: f.doStep(0.0, -0.002))
+        assert "illegal call in state StepMode" in rejected(log, f.enterEventMode)
+        assert "illegal call in state StepMode" in rejected(log, f.enterStepMode)
+        assert "illegal call in state StepMode" in rejected(log, f.updateDiscreteStates)
+        assert "currentCommunicationPoint" in rejected(log, lambda: f.doStep(1.0, 0.002))
+        assert "invalid" in rejected(log, lambda: f.doStep(0.0, -0.002))
         assert f.doStep(0.0, 0.002) == (False, False, False, 0.002)  # no event, no early return
         assert f.getFloat64([vr["time"]]) == [0.002] and f.getFloat64([vr["m"]]) == [4.5]
         # variable types the model has none of, features it does not declare
-        assert f.getInt32([]) == [] and "no Int32 variables" in _rejected(log, lambda: f.getInt32([vr["z"]]))
+        assert f.getInt32([]) == [] and "no Int32 variables" in rejected(log, lambda: f.getInt32([vr["z"]]))
         one_vr, one_d, one_q = (ctypes.c_uint * 1)(0), (ctypes.c_double * 1)(), (ctypes.c_int * 1)()
-        assert "no clocks" in _rejected(log, lambda: f.getIntervalDecimal(one_vr, one_d, one_q))
-        assert "structural parameters" in _rejected(log, f.enterConfigurationMode)
+        assert "no clocks" in rejected(log, lambda: f.getIntervalDecimal(one_vr, one_d, one_q))
+        assert "structural parameters" in rejected(log, f.enterConfigurationMode)
         n_dep = ctypes.c_size_t()
-        assert "providesPerElementDependencies" in _rejected(
+        assert "providesPerElementDependencies" in rejected(
             log, lambda: _sym(f, "fmi3GetNumberOfVariableDependencies", ctypes.c_uint(vr["z"]), ctypes.byref(n_dep)))
-        assert "providesEvaluateDiscreteStates" in _rejected(log, lambda: f.fmi3EvaluateDiscreteStates(f.component))
-        assert "maxOutputDerivativeOrder" in _rejected(log, lambda: f.getOutputDerivatives([vr["z"]], [1]))
-        assert "only for Model Exchange" in _rejected(log, lambda: _sym(f, "fmi3GetNumberOfContinuousStates", ctypes.byref(ctypes.c_size_t())))
+        assert "providesEvaluateDiscreteStates" in rejected(log, lambda: f.fmi3EvaluateDiscreteStates(f.component))
+        assert "maxOutputDerivativeOrder" in rejected(log, lambda: f.getOutputDerivatives([vr["z"]], [1]))
+        assert "only for Model Exchange" in rejected(log, lambda: _sym(f, "fmi3GetNumberOfContinuousStates", ctypes.byref(ctypes.c_size_t())))
         f.terminate()
-        assert "illegal call in state Terminated" in _rejected(log, lambda: f.doStep(0.002, 0.002))
+        assert "illegal call in state Terminated" in rejected(log, lambda: f.doStep(0.002, 0.002))
         assert f.getFloat64([vr["z"]])[0] > -55.0  # getting is still allowed
         f.reset()
-        assert "illegal call" in _rejected(log, lambda: f.getFloat64([vr["z"]]))  # back to Instantiated
+        assert "illegal call" in rejected(log, lambda: f.getFloat64([vr["z"]]))  # back to Instantiated
     finally:
         f.freeInstance()
 
@@ -601,18 +590,18 @@ def test_state_machine_me(fmu3: str) -> None:
         x = (ctypes.c_double * 13)()
         z = (ctypes.c_double * 5)()
         assert f.getNumberOfContinuousStates() == 13 and f.getNumberOfEventIndicators() == 5
-        assert "illegal call" in _rejected(log, f.enterContinuousTimeMode)
+        assert "illegal call" in rejected(log, f.enterContinuousTimeMode)
         f.enterInitializationMode(startTime=2.0)
         f.exitInitializationMode()  # -> EventMode
-        assert "illegal call in state EventMode" in _rejected(log, lambda: f.setContinuousStates(x, 13))
-        assert "illegal call" in _rejected(log, lambda: f.completedIntegratorStep())
-        assert "illegal call in state EventMode" in _rejected(
+        assert "illegal call in state EventMode" in rejected(log, lambda: f.setContinuousStates(x, 13))
+        assert "illegal call" in rejected(log, lambda: f.completedIntegratorStep())
+        assert "illegal call in state EventMode" in rejected(
             log, lambda: _sym(f, "fmi3DoStep", ctypes.c_double(0.0), ctypes.c_double(0.1), ctypes.c_bool(True),
                               None, None, None, None))  # fmt: skip
         assert f.updateDiscreteStates() == (False, False, False, False, False, 0.0)
         f.enterContinuousTimeMode()
-        assert "illegal call in state ContinuousTimeMode" in _rejected(log, f.updateDiscreteStates)
-        assert "m is fixed" in _rejected(log, lambda: f.setFloat64([vr["m"]], [1.0]))
+        assert "illegal call in state ContinuousTimeMode" in rejected(log, f.updateDiscreteStates)
+        assert "m is fixed" in rejected(log, lambda: f.setFloat64([vr["m"]], [1.0]))
         f.getContinuousStates(x, 13)
         assert x[2] == -55.0 and x[6] == 1.0 and f.getFloat64([vr["time"]]) == [2.0]
         f.setTime(2.5)
@@ -622,8 +611,8 @@ def test_state_machine_me(fmu3: str) -> None:
         f.getEventIndicators(z, 5)
         assert list(z) == f.getFloat64([vr[v.name] for v in FMI3_EXTRA_VARIABLES[1:]])
         assert f.completedIntegratorStep() == (False, False)
-        assert "nx = 12" in _rejected(log, lambda: f.setContinuousStates(x, 12))
-        assert "ni = 4" in _rejected(log, lambda: f.getEventIndicators(z, 4))
+        assert "nx = 12" in rejected(log, lambda: f.setContinuousStates(x, 12))
+        assert "ni = 4" in rejected(log, lambda: f.getEventIndicators(z, 4))
         f.enterEventMode()
         f.updateDiscreteStates()
         f.terminate()
@@ -671,11 +660,11 @@ def test_debug_logging(fmu3: str) -> None:
         del log[:]
         f.reset()
         assert log == []
-        assert "unknown log category 'nope'" in _rejected(log, lambda: f.setDebugLogging(True, ["nope"]))
+        assert "unknown log category 'nope'" in rejected(log, lambda: f.setDebugLogging(True, ["nope"]))
         # FMI 3.0 messages are plain text: a '%' is not escaped (FMI 2.0 escapes it)
         f.enterInitializationMode()
         f.exitInitializationMode()
-        assert "%" not in _rejected(log, lambda: f.setFloat64([vr["u"]], [math.nan]))
+        assert "%" not in rejected(log, lambda: f.setFloat64([vr["u"]], [math.nan]))
     finally:
         f.freeInstance()
 
