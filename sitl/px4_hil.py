@@ -30,6 +30,7 @@ from __future__ import annotations
 import collections
 import logging
 import math
+import random
 import select
 import socket
 import time
@@ -74,6 +75,11 @@ class Px4SimConfig:
     gps_rate_hz : HIL_GPS rate, Hz
     eph_cm, epv_cm : reported GPS accuracies, cm
     origin, mag : sensors.GeoOrigin, sensors.MagneticField
+    accel_noise_mps2, gyro_noise_rps, mag_noise_gauss, baro_noise_hpa : standard deviations of
+        white noise added to HIL_SENSOR (0 = exact values). PX4 marks a sensor whose value never
+        changes STALE and its EKF then never aligns on the ground; the runner turns on 0.01 m/s^2,
+        0.001 rad/s, 0.0005 G, 0.002 hPa (docs/sitl.md)
+    noise_seed : seed of the noise generator (runs are reproducible)
     """
 
     step_s: float = 0.004
@@ -82,6 +88,16 @@ class Px4SimConfig:
     epv_cm: int = 40
     origin: GeoOrigin = field(default_factory=GeoOrigin)
     mag: MagneticField = field(default_factory=MagneticField)
+    accel_noise_mps2: float = 0.0
+    gyro_noise_rps: float = 0.0
+    mag_noise_gauss: float = 0.0
+    baro_noise_hpa: float = 0.0
+    noise_seed: int = 0
+
+    @classmethod
+    def for_px4(cls) -> "Px4SimConfig":
+        """The configuration a real PX4 needs: small seeded sensor noise (see above)."""
+        return cls(accel_noise_mps2=0.01, gyro_noise_rps=0.001, mag_noise_gauss=0.0005, baro_noise_hpa=0.002)
 
 
 class Px4HilModel:
@@ -107,6 +123,12 @@ class Px4HilModel:
         self.armed = False
         self.step_count = 0
         self.stats: collections.Counter[str] = collections.Counter()
+        self._rng = random.Random(cfg.noise_seed)
+
+    def _noisy(self, values, sigma: float) -> list[float]:
+        if sigma <= 0.0:
+            return [float(v) for v in values]
+        return [float(v) + self._rng.gauss(0.0, sigma) for v in values]
 
     @property
     def time_usec(self) -> int:
@@ -119,10 +141,10 @@ class Px4HilModel:
     def hil_sensor(self):
         """HIL_SENSOR for the current state (module docstring)."""
         b, c = self.body, self.cfg
-        acc, gyro = b.accel_body(), b.gyro()
-        m = body_from_ned(b.quaternion(), (c.mag.north, c.mag.east, c.mag.down))
+        acc, gyro = self._noisy(b.accel_body(), c.accel_noise_mps2), self._noisy(b.gyro(), c.gyro_noise_rps)
+        m = self._noisy(body_from_ned(b.quaternion(), (c.mag.north, c.mag.east, c.mag.down)), c.mag_noise_gauss)
         alt = c.origin.alt_m - b.position()[2]
-        p_hpa = isa_pressure_pa(alt) / 100.0
+        p_hpa = self._noisy((isa_pressure_pa(alt) / 100.0,), c.baro_noise_hpa)[0]
         return mav.MAVLink_hil_sensor_message(
             self.time_usec, acc[0], acc[1], acc[2], gyro[0], gyro[1], gyro[2], m[0], m[1], m[2],
             p_hpa, 0.0, alt, isa_temperature_c(alt), FIELDS_UPDATED, 0)
@@ -183,6 +205,10 @@ class Px4HilModel:
         return b.step(u, tau, dt)
 
 
+class Px4Stalled(ConnectionError):
+    """PX4 stopped answering the simulator's sensor steps (lockstep)."""
+
+
 class Px4SimulatorServer:
     """TCP server PX4 SITL connects to (port 4560 + instance); lockstep on HIL_SENSOR time.
 
@@ -191,7 +217,7 @@ class Px4SimulatorServer:
     """
 
     def __init__(self, model: Px4HilModel, host: str = "127.0.0.1", port: int = PX4_PORT,
-                 answer_timeout_s: float = 1.0):
+                 answer_timeout_s: float = 0.2, stall_s: float = 5.0):
         self.model = model
         self.listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self.listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -201,6 +227,12 @@ class Px4SimulatorServer:
         self.parser = mav.MAVLink(None, 1, 51)     # sim ids: system 1, component 51 (like Gazebo)
         self.parser.robust_parsing = True
         self.answer_timeout_s = answer_timeout_s
+        #: wall seconds of consecutive unanswered steps after which PX4 is declared stalled
+        self.stall_s = stall_s
+        self._unanswered_since: float | None = None
+        #: pace: simulation seconds per wall second (None = as fast as PX4 answers)
+        self.speed: float | None = None
+        self._pace0: tuple[float, float] | None = None     # (wall, sim) of the pacing origin
         self.lockstep = False
         self.on_message = None
         self.heartbeats = 0
@@ -251,18 +283,38 @@ class Px4SimulatorServer:
         self.send(*m.sensor_messages())
         if self.lockstep:
             deadline = time.monotonic() + self.answer_timeout_s
-            while not self._receive(deadline - time.monotonic()):
+            answered = False
+            while not (answered := self._receive(deadline - time.monotonic())):
                 if time.monotonic() >= deadline:
-                    self.timeouts += 1
-                    log.warning("no HIL_ACTUATOR_CONTROLS within %.1f s at t = %.3f s", self.answer_timeout_s,
-                                m.body.t)
                     break
+            if answered:
+                self._unanswered_since = None
+            else:
+                self.timeouts += 1
+                now = time.monotonic()
+                self._unanswered_since = self._unanswered_since or now
+                log.warning("no HIL_ACTUATOR_CONTROLS within %.1f s at t = %.3f s", self.answer_timeout_s, m.body.t)
+                if now - self._unanswered_since > self.stall_s:
+                    raise Px4Stalled(f"PX4 stopped answering the simulator at t = {m.body.t:.3f} s "
+                                     f"(no HIL_ACTUATOR_CONTROLS for {now - self._unanswered_since:.1f} s)")
+            self._pace()
         else:
             target = self.wall0 + m.body.t + m.cfg.step_s
             while (left := target - time.monotonic()) > 0:
                 self._receive(left)
             self._receive(0.0)
         m.step()
+
+    def _pace(self) -> None:
+        """With ``speed``: hold the simulation at most ``speed`` x the wall clock."""
+        if not self.speed:
+            return
+        t = self.model.body.t
+        if self._pace0 is None:
+            self._pace0 = (time.monotonic(), t)
+        target = self._pace0[0] + (t - self._pace0[1]) / self.speed
+        while (left := target - time.monotonic()) > 0:
+            self._receive(left)
 
     def close(self) -> None:
         if self.conn is not None:

@@ -41,6 +41,46 @@ log = logging.getLogger("helivs.sitl.router")
 hmav = codec.mav
 
 GCS_IDS = (255, 190)
+#: wall seconds without a frame from the controller after which its heartbeat is no longer relayed
+CONTROLLER_SILENT_S = 2.0
+INT_PARAM_TYPES = {apm.MAV_PARAM_TYPE_UINT8, apm.MAV_PARAM_TYPE_INT8, apm.MAV_PARAM_TYPE_UINT16,
+                   apm.MAV_PARAM_TYPE_INT16, apm.MAV_PARAM_TYPE_UINT32, apm.MAV_PARAM_TYPE_INT32}
+
+
+def param_wire_value(value: float, ptype: int) -> float:
+    """The PARAM_SET/PARAM_VALUE float field of ``value``: integer types as their int32 bytes."""
+    if ptype in INT_PARAM_TYPES:
+        return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+    return float(value)
+
+
+#: MAVLink EVENT (common.xml, id 410): id uint32, event_time_boot_ms uint32, sequence uint16,
+#: destination_component, destination_system, log_levels uint8, arguments uint8[40]
+MSG_ID_EVENT = 410
+_EVENT = struct.Struct("<IIHBBB40s")
+
+
+def decode_event(payload: bytes) -> tuple[int, int]:
+    """(event id, log_levels) of an EVENT payload (MAVLink 2 trims trailing zeros: padded)."""
+    ev_id, _t, _seq, _dc, _ds, levels, _args = _EVENT.unpack(payload[:_EVENT.size].ljust(_EVENT.size, b"\0"))
+    return ev_id, levels
+
+
+def load_px4_events(path: Path) -> dict[int, str]:
+    """PX4's event metadata (build/<target>/events/all_events.json[.xz]) as id -> message.
+
+    The 32-bit event id is (component id << 24) | sub id; messages keep their ``{n}``
+    argument placeholders (the arguments are not decoded)."""
+    import json
+    import lzma
+    raw = lzma.decompress(path.read_bytes()) if path.suffix == ".xz" else path.read_bytes()
+    doc = json.loads(raw)
+    out = {}
+    for comp_id, comp in (doc.get("components") or {}).items():
+        for ns in (comp.get("event_groups") or {}).values():
+            for sub_id, ev in (ns.get("events") or {}).items():
+                out[(int(comp_id) << 24) | int(sub_id)] = ev.get("message", "")
+    return out
 CAMERA_IDS = (1, 100)   # MAV_COMP_ID_CAMERA
 TO_CONTROLLER = {hmav.MAVLINK_MSG_ID_ATTITUDE, hmav.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
                  hmav.MAVLINK_MSG_ID_HEARTBEAT}
@@ -179,6 +219,7 @@ class Router:
         self.sys_status = None
         self.local_position = None
         self.attitude = None
+        self.rc_channels = None           # the last RC_CHANNELS (ArduPilot's RC input, once live)
         self.acks: dict[int, object] = {}
         self.statustexts: list[tuple[float, int, str]] = []
         self.params: dict[str, float] = {}
@@ -186,6 +227,12 @@ class Router:
         self.diag = None
         self.counts: collections.Counter[str] = collections.Counter()
         self._next_hb = 0.0
+        self._ctl_heartbeat = None                   # the controller's last HEARTBEAT message
+        self._ctl_heard = 0.0                        # wall clock of its last frame, s
+        #: () -> s, the clock of the GCS heartbeat (default wall clock; the runner sets vehicle time)
+        self.clock = time.monotonic
+        #: PX4 events (EVENT messages) decoded with the build's event metadata, if given
+        self.events_catalog: dict[int, str] = {}
 
     # --- autopilot side --------------------------------------------------------------------
     def send_autopilot(self, *msgs, encoder=None) -> None:
@@ -200,18 +247,37 @@ class Router:
         self.send_autopilot(apm.MAVLink_command_long_message(*self.autopilot_ids, command, confirmation, *p))
 
     def set_param(self, name: str, value: float, ptype: int = apm.MAV_PARAM_TYPE_REAL32) -> None:
-        self.send_autopilot(apm.MAVLink_param_set_message(*self.autopilot_ids, name.encode(), float(value), ptype))
+        """PARAM_SET. Integer types travel as their bytes in the float field (PX4 reads the field
+        byte for byte; a float(value) would arrive as a huge integer)."""
+        self.params.pop(name, None)
+        self.send_autopilot(apm.MAVLink_param_set_message(*self.autopilot_ids, name.encode(),
+                                                          param_wire_value(value, ptype), ptype))
+
+    def param_confirmed(self, name: str, value: float, ptype: int) -> bool:
+        """Whether the autopilot echoed ``name`` with ``value`` (decoded the way it was sent)."""
+        got = self.params.get(name)
+        if got is None:
+            return False
+        return param_wire_value(value, ptype) == got if ptype in INT_PARAM_TYPES else abs(got - value) <= 1e-6 * max(
+            1.0, abs(value))
 
     def set_message_interval(self, msg_id: int, interval_us: int) -> None:
         self.command(apm.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval_us)
 
     def tick(self) -> None:
-        """GCS HEARTBEAT once per wall-clock second."""
-        now = time.monotonic()
+        """GCS HEARTBEAT once per second of ``clock`` (the vehicle's, so an unpaced run does not
+        look like a lost ground station to the autopilot)."""
+        now = self.clock()
         if now >= self._next_hb:
             self._next_hb = now + 1.0
             self.send_autopilot(apm.MAVLink_heartbeat_message(apm.MAV_TYPE_GCS, apm.MAV_AUTOPILOT_INVALID, 0, 0,
                                                               apm.MAV_STATE_ACTIVE, 3))
+            # the controller's own HEARTBEAT follows its wall clock; the autopilot's link-loss check
+            # follows vehicle time: relay it once per vehicle second while the controller is heard
+            if self._ctl_heartbeat is not None and time.monotonic() - self._ctl_heard < CONTROLLER_SILENT_S:
+                frame = self.as_controller.pack(self._ctl_heartbeat)      # its ids, our sequence
+                self._log_chunk(self.ap_tlog, frame)
+                self.ap.send(frame)
 
     def on_autopilot_data(self, data: bytes) -> None:
         for m in self.ap_parser.parse_buffer(data) or ():
@@ -233,6 +299,12 @@ class Router:
                 text = m.text if isinstance(m.text, str) else m.text.decode(errors="replace")
                 self.statustexts.append((time.monotonic(), m.severity, text.rstrip("\x00")))
                 log.info("autopilot: %s", text)
+            elif mid == MSG_ID_EVENT:     # not in pymavlink's generated dialects: decoded here
+                ev_id, levels = decode_event(bytes(getattr(m, "data", b"")))
+                text = self.events_catalog.get(ev_id, f"event id {ev_id:#x}")
+                self.statustexts.append((time.monotonic(), levels & 0x0F, text))
+                self.counts["events"] += 1
+                log.info("autopilot event: %s", text)
             elif mid == apm.MAVLINK_MSG_ID_PARAM_VALUE:
                 pid = m.param_id if isinstance(m.param_id, str) else m.param_id.decode()
                 self.params[pid.rstrip("\x00")] = m.param_value
@@ -240,6 +312,8 @@ class Router:
                 self.local_position = m
             elif mid == apm.MAVLINK_MSG_ID_ATTITUDE:
                 self.attitude = m
+            elif mid == apm.MAVLINK_MSG_ID_RC_CHANNELS:
+                self.rc_channels = m
             if self.forwarding and mid in TO_CONTROLLER:
                 if mid == apm.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
                     fixed = hmav.MAVLink_local_position_ned_message(
@@ -272,6 +346,10 @@ class Router:
             buf = bytes(m.get_msgbuf())
             self.ctl_tlog.write(buf)
             mid = m.get_msgId()
+            self._ctl_heard = time.monotonic()
+            if mid == hmav.MAVLINK_MSG_ID_HEARTBEAT:      # relayed on vehicle time by tick()
+                self._ctl_heartbeat = m
+                continue
             if mid == hmav.MAVLINK_MSG_ID_IBVS_DIAGNOSTICS:
                 self.diag = codec.diagnostics_from_message(m)
                 continue
@@ -300,11 +378,12 @@ class Router:
         handles the links, returns the ready ``extra`` objects."""
         fds = [self.ap, self.ctl, *extra]
         ready = select.select(fds, [], [], max(timeout, 0.0))[0]
-        if self.ap in ready:
-            while (data := self.ap.recv()) is not None:
-                self.on_autopilot_data(data)
-                if self.ap.datagram:
+        if self.ap in ready:              # drain: stale ATTITUDE/LOCAL_POSITION_NED must not queue up
+            for _ in range(500):
+                data = self.ap.recv()
+                if data is None:
                     break
+                self.on_autopilot_data(data)
         if self.ctl in ready:
             for _ in range(100):
                 data = self.ctl.recv()
@@ -316,6 +395,11 @@ class Router:
 
     def statustext_since(self, t0: float) -> list[str]:
         return [text for t, _sev, text in self.statustexts if t >= t0]
+
+    def prearm_texts(self) -> list[str]:
+        """Every distinct pre-arm / arming refusal the autopilot has reported, in order."""
+        return list(dict.fromkeys(text for _t, _sev, text in self.statustexts
+                                  if text.startswith(("PreArm", "Arm", "Arming", "Preflight"))))
 
     @staticmethod
     def _log_chunk(tlog: Tlog, data: bytes) -> None:

@@ -31,8 +31,11 @@ def add_parser(sub) -> None:
         s.add_argument("--factory", default="controller:make_controller", help="controller library MODULE:FUNC")
         if name == "ardupilot":
             s.add_argument("--defaults", help="parameter file instead of the built-in copter-heli + helivs one")
+            s.add_argument("--ideal-ahrs", action="store_true",
+                           help="analysis: ArduPilot uses the simulator's true state instead of EKF3 "
+                                "(AHRS_EKF_TYPE 10), isolating the estimator's errors")
         else:
-            s.add_argument("--rootfs", help="PX4 working directory (default: the binary's ../..)")
+            s.add_argument("--rootfs", metavar="DATA", help="PX4's data directory with init.d-posix/ (default: BINARY/../../etc); each run gets a fresh working directory in --out")
             s.add_argument("--autostart", type=int, default=10016, help="PX4_SYS_AUTOSTART airframe id")
     p.set_defaults(func=_run)
 
@@ -45,7 +48,8 @@ def _run(args: argparse.Namespace) -> int:
         env = ARDUPILOT_ENV if args.autopilot == "ardupilot" else PX4_ENV
         binary = resolve_binary(args.binary, env, "ArduPilot" if args.autopilot == "ardupilot" else "PX4")
         out = Path(args.out or f"runs/sitl-{args.autopilot}-{scenario.name}")
-        extra = ({"defaults": Path(args.defaults) if args.defaults else None} if args.autopilot == "ardupilot"
+        extra = ({"defaults": Path(args.defaults) if args.defaults else None, "ideal_ahrs": args.ideal_ahrs}
+                 if args.autopilot == "ardupilot"
                  else {"rootfs": Path(args.rootfs) if args.rootfs else None, "autostart": args.autostart})
         summary = fly(args.autopilot, scenario, out, binary, camera_rate_hz=args.camera_rate,
                       speedup=args.speedup, ready_timeout_s=args.ready_timeout,

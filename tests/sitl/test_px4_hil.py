@@ -147,3 +147,70 @@ def test_disarmed_outputs_are_zero(model):
     msg = px4mav.MAVLink_hil_actuator_controls_message(0, [1.0] * 16, 1, 1)
     model.apply_actuators(msg)
     assert not model.armed and model.controls == [0.0] * 16
+
+
+def test_integer_parameters_travel_as_their_bytes_and_the_echo_is_checked(tmp_path):
+    """PX4 reads PARAM_SET.param_value byte for byte for integer types: CA_AIRFRAME 11 sent as
+    float(11) arrived as 1093664768 ("Unknown airframe"). The router packs the int32's bytes."""
+    import struct
+
+    from sitl.router import INT_PARAM_TYPES, Router, UdpPeer, param_wire_value
+    assert px4mav.MAV_PARAM_TYPE_INT32 in INT_PARAM_TYPES
+    wire = param_wire_value(11, px4mav.MAV_PARAM_TYPE_INT32)
+    assert struct.unpack("<i", struct.pack("<f", wire))[0] == 11
+    assert struct.unpack("<i", struct.pack("<f", float(11)))[0] == 1093664768       # the old bug
+    assert param_wire_value(0.125, px4mav.MAV_PARAM_TYPE_REAL32) == 0.125
+    ap, ctl = UdpPeer("127.0.0.1", 0), UdpPeer("127.0.0.1", 0)
+    r = Router(ap, ctl, tmp_path, thrust_map=lambda u: 0.5)
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    ap.peer = sink.getsockname()
+    try:
+        r.set_param("CA_AIRFRAME", 11, px4mav.MAV_PARAM_TYPE_INT32)
+        (m,) = px4mav.MAVLink(None).parse_buffer(sink.recv(4096))
+        assert m.get_type() == "PARAM_SET" and struct.unpack("<i", struct.pack("<f", m.param_value))[0] == 11
+        assert not r.param_confirmed("CA_AIRFRAME", 11, px4mav.MAV_PARAM_TYPE_INT32)     # no echo yet
+        r.params["CA_AIRFRAME"] = float(11)                                              # a wrong echo
+        assert not r.param_confirmed("CA_AIRFRAME", 11, px4mav.MAV_PARAM_TYPE_INT32)
+        r.params["CA_AIRFRAME"] = wire
+        assert r.param_confirmed("CA_AIRFRAME", 11, px4mav.MAV_PARAM_TYPE_INT32)
+    finally:
+        r.close()
+        sink.close()
+
+
+def test_px4_events_are_named_from_the_build_metadata(tmp_path):
+    """PX4 reports most pre-arm reasons as EVENT (id 410, not in pymavlink's dialects): the id is
+    (component << 24) | sub id of the build's events/all_events.json(.xz)."""
+    import json
+    import lzma
+    import struct
+
+    from sitl.router import decode_event, load_px4_events
+    doc = {"components": {"1": {"namespace": "px4", "event_groups": {"health": {"events": {
+        "4660": {"name": "x", "message": "Preflight Fail: heading estimate not stable"}}}}}}}
+    path = tmp_path / "all_events.json.xz"
+    path.write_bytes(lzma.compress(json.dumps(doc).encode()))
+    catalog = load_px4_events(path)
+    ev_id = (1 << 24) | 4660
+    assert catalog == {ev_id: "Preflight Fail: heading estimate not stable"}
+    payload = struct.pack("<IIHBBB", ev_id, 1234, 7, 0, 0, 0x44) + bytes(40)
+    assert decode_event(payload) == (ev_id, 0x44)
+    assert decode_event(payload[:13]) == (ev_id, 0x44)        # MAVLink 2 trailing-zero truncation
+
+
+def test_sensor_noise_is_optional_and_seeded():
+    """PX4 marks a sensor whose value never changes STALE: the runner adds small seeded noise;
+    by default the values stay exact (the tests above compare them to closed forms)."""
+    def two_samples(cfg):
+        m = Px4HilModel(dict(PARAMETER_DEFAULTS, **STATE), cfg=cfg)
+        try:
+            a, b = m.hil_sensor(), m.hil_sensor()
+        finally:
+            m.close()
+        return [(s.xacc, s.ygyro, s.zmag, s.abs_pressure) for s in (a, b)]
+    exact = two_samples(Px4SimConfig())
+    assert exact[0] == exact[1]
+    noisy = two_samples(Px4SimConfig.for_px4())
+    assert noisy[0] != noisy[1] and noisy == two_samples(Px4SimConfig.for_px4())        # reproducible
+    assert max(abs(n - e) for n, e in zip(noisy[0], exact[0])) < 0.1                     # small

@@ -4,6 +4,7 @@ setup sequence up to the EKF-not-ready and arming-refused explanations. A real S
 test_sitl_binary.py (skipped without a binary)."""
 from __future__ import annotations
 
+import json
 import socket
 import stat
 import sys
@@ -24,7 +25,7 @@ FAKE = textwrap.dedent('''\
     assert os.path.exists(args[args.index("--defaults") + 1])
     mode = os.environ["FAKE_AP_MODE"]
     srv = socket.socket(); srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    srv.bind(("0.0.0.0", 5760)); srv.listen(1)
+    srv.bind(("127.0.0.1", 5760)); srv.listen(1)
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM); udp.settimeout(0.1)
     conn = None
     class W:
@@ -33,7 +34,9 @@ FAKE = textwrap.dedent('''\
                 conn.sendall(b)
     ap = apm.MAVLink(W(), 1, 1); parser = apm.MAVLink(None, 1, 1)
     custom_mode, frame, t_end = 0, 0, time.monotonic() + 60
-    ready = mode != "never_ready"
+    ekf_ready = mode != "never_ready"
+    rc_live_frame = 2400 if mode == "late_rc" else 1200     # SITL's RC input starts after boot
+    interlock_enabled = True                                  # RC8 = 1800 reads MIDDLE = enabled
     while time.monotonic() < t_end:
         udp.sendto(struct.pack("<HHI16H", 18458, 1200, frame, *([1500] * 7 + [1900] + [0] * 8)), ("127.0.0.1", 9002))
         try:
@@ -45,14 +48,23 @@ FAKE = textwrap.dedent('''\
             conn, _ = srv.accept()
         if conn is None:
             continue
+        rc_live = frame >= rc_live_frame
+        if frame == rc_live_frame:       # RC input starts: RC8 is read, the interlock is enabled again
+            interlock_enabled = True
+            ap.statustext_send(apm.MAV_SEVERITY_INFO, b"RCInput: decoding UDP (Pulses)")
+            ap.statustext_send(apm.MAV_SEVERITY_INFO, b"RC8: MotorInterlock MIDDLE")
         if frame % 600 == 0:
             ap.heartbeat_send(apm.MAV_TYPE_HELICOPTER, apm.MAV_AUTOPILOT_ARDUPILOTMEGA, 1, custom_mode, 3)
-            health = 0x10000000 if ready else 0
-            ap.sys_status_send(0, 0, health, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
-            if ready:
+            ready = ekf_ready and not interlock_enabled
+            ap.sys_status_send(0, 0, 0x10000000 if ready else 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+            if rc_live:
+                ap.rc_channels_send(frame // 1200 * 1000, 16, *([1500] * 7 + [1800] + [0] * 10), 255)
+            if ekf_ready:
                 ap.local_position_ned_send(frame // 1200 * 1000, 0, 0, 0, 0, 0, 0)
             else:
                 ap.statustext_send(apm.MAV_SEVERITY_CRITICAL, b"PreArm: EKF3 waiting for GPS config data")
+            if interlock_enabled:
+                ap.statustext_send(apm.MAV_SEVERITY_CRITICAL, b"PreArm: Motor Interlock Enabled")
         if select.select([conn], [], [], 0)[0]:
             data = conn.recv(65536)
             if not data:
@@ -63,8 +75,10 @@ FAKE = textwrap.dedent('''\
                 result = apm.MAV_RESULT_ACCEPTED
                 if m.command == apm.MAV_CMD_DO_SET_MODE:
                     custom_mode = int(m.param2)
+                elif m.command == apm.MAV_CMD_DO_AUX_FUNCTION and int(m.param1) == 32:
+                    interlock_enabled = int(m.param2) != 0   # before RC input starts it is overwritten
                 elif m.command == apm.MAV_CMD_COMPONENT_ARM_DISARM:
-                    ap.statustext_send(apm.MAV_SEVERITY_CRITICAL, b"Arm: Motor Interlock Enabled")
+                    ap.statustext_send(apm.MAV_SEVERITY_CRITICAL, b"Arm: the fake autopilot stops here")
                     result = apm.MAV_RESULT_FAILED
                 ap.command_ack_send(m.command, result)
 ''')
@@ -114,14 +128,17 @@ def test_busy_ports_are_explained():
 
 def test_param_file_has_heli_defaults_and_thrust_as_collective(tmp_path):
     text = runner.write_param_file(tmp_path / "p.parm").read_text()
-    for line in ("FRAME_CLASS 6", "GUID_OPTIONS 8", "H_COL_MIN 1460", "H_COL_MAX 1740", "H_RSC_MODE 2",
-                 "ATC_HOVR_ROL_TRM 0"):
-        assert line in text.splitlines()
+    lines = text.splitlines()
+    for line in ("FRAME_CLASS 6", "GUID_OPTIONS 8", "H_COL_MIN 1460", "H_COL_MAX 1740", "H_COL_ANG_MAX 12",
+                 "H_RSC_MODE 2", "COMPASS_OFS_X 2.8749", "INS_ACC3SCAL_Z 1.0", "SIM_MAG1_OFS_X 2.8749"):
+        assert line in lines
+    assert "ATC_HOVR_ROL_TRM 0" in lines and "ATC_HOVR_ROL_TRM 320" not in lines   # the override wins
 
 
 @pytest.mark.skipif(not _ports_free(), reason="UDP 9002 / TCP 5760 in use on this machine")
-@pytest.mark.parametrize("mode, expect", [("refuse_arm", ["arming refused", "Motor Interlock Enabled"]),
-                                          ("never_ready", ["EKF not ready", "PreArm: EKF3 waiting"])])
+@pytest.mark.parametrize("mode, expect", [("refuse_arm", ["arming refused", "the fake autopilot stops here"]),
+                                          ("late_rc", ["arming refused", "the fake autopilot stops here"]),
+                                          ("never_ready", ["not ready to arm", "PreArm: EKF3 waiting"])])
 def test_setup_sequence_against_a_fake_sitl(fake_binary, tmp_path, monkeypatch, capsys, mode, expect):
     monkeypatch.setenv("FAKE_AP_MODE", mode)
     out = tmp_path / "run"
@@ -131,6 +148,11 @@ def test_setup_sequence_against_a_fake_sitl(fake_binary, tmp_path, monkeypatch, 
     assert status == 2, err
     for e in expect:
         assert e in err
+    summary = json.loads((out / "summary.json").read_text())      # written on every exit
+    assert summary["diverged"] and expect[0] in summary["reason"] and expect[1] in " ".join(summary["prearm_texts"])
+    if mode != "never_ready":     # the interlock went low after RC input started: pre-arm passed
+        assert "ready" in summary["milestones_vehicle_s"]
+        assert summary["milestones_vehicle_s"]["ready"] > (2.0 if mode == "late_rc" else 1.0)
     assert (out / "autopilot.tlog").stat().st_size > 0
     assert "GUID_OPTIONS 8" in (out / "sitl" / "helivs-heli.parm").read_text()
     from pymavlink import mavutil
