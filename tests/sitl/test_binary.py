@@ -54,7 +54,9 @@ def _fly(autopilot: str, scenario: str, binary: str, out: Path, *extra: str) -> 
     assert not s["diverged"] and s["reason"] == "completed", s["reason"]
     assert not s["touchdowns"] or all(t["t"] < s["engaged_at_vehicle_time_s"] for t in s["touchdowns"]), \
         s["touchdowns"]
-    assert s["physics"]["frames"] > 0 and s["router"]["setpoints"] > 0
+    physics = s["physics"]
+    assert physics.get("frames", physics.get("steps", 0)) > 0 and s["router"]["setpoints"] > 0
+    assert physics.get("lockstep_timeouts", 0) == 0, physics         # PX4: every step answered
     assert (out / "autopilot.tlog").stat().st_size > 0 and (out / "link.tlog").stat().st_size > 0
     return s
 
