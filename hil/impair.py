@@ -357,6 +357,8 @@ class ImpairedTransport:
         self._rx_rest = b""
         self._rx_rest_since = 0.0
         self._passthrough = not (spec.down.active or spec.up.active or spec.outages())
+        #: source address of the packet ``recv`` returned last (UDP), for ``confirm_source``
+        self.source = None
 
     # clocks: "tau" = wall * K, a simulation-scaled monotone clock for scheduling
     def _tau(self) -> float:
@@ -415,7 +417,7 @@ class ImpairedTransport:
         st.corrupted_bits += len(flips)
         return bytes(buf)
 
-    def _admit(self, d: str, data: bytes) -> None:
+    def _admit(self, d: str, data: bytes, src=None) -> None:
         """One packet enters direction ``d`` now: decide its fate and queue it."""
         cfg, st, rng = self.spec.direction(d), self.stats[d], self._rng[d]
         nf = count_frames(data) if data and data[0] in (0xFD, 0xFE) else 0
@@ -454,7 +456,7 @@ class ImpairedTransport:
         st.duplicated += copies - 1
         for _ in range(copies):
             self._seq += 1
-            heapq.heappush(self._queue[d], (due, self._seq, data, nf))
+            heapq.heappush(self._queue[d], (due, self._seq, data, nf, src))
 
     def _drop(self, d: str, cause: str, nf: int) -> None:
         self.stats[d].dropped[cause] += 1
@@ -463,7 +465,9 @@ class ImpairedTransport:
     def _due(self, d: str, now: float):
         q = self._queue[d]
         if q and q[0][0] <= now:
-            _, _, data, nf = heapq.heappop(q)
+            _, _, data, nf, src = heapq.heappop(q)
+            if d == "up":
+                self.source = src
             st = self.stats[d]
             st.delivered_packets += 1
             st.delivered_frames += nf
@@ -477,7 +481,7 @@ class ImpairedTransport:
 
     def _ingest(self, data: bytes) -> None:
         if self.datagram:
-            self._admit("up", data)
+            self._admit("up", data, getattr(self.inner, "source", None))
             return
         packets, self._rx_rest = split_frames(self._rx_rest + data)
         self._rx_rest_since = self.wall()
@@ -512,6 +516,7 @@ class ImpairedTransport:
         meanwhile deliver the plant's packets that fall due."""
         if self._passthrough:
             data = self.inner.recv(timeout)
+            self.source = getattr(self.inner, "source", None)
             if data:
                 st, nf = self.stats["up"], count_frames(data)
                 st.packets += 1
@@ -542,6 +547,17 @@ class ImpairedTransport:
             got = self.inner.recv(max(wait, 0.0))
             if got:
                 self._ingest(got)
+
+    def confirm_source(self, addr=None) -> None:
+        """The link confirmed the packet last returned: the inner transport answers its source
+        (:meth:`mavlink_bridge.transport.UdpTransport.confirm_source`)."""
+        confirm = getattr(self.inner, "confirm_source", None)
+        if confirm is not None:
+            confirm(self.source if addr is None else addr)
+
+    @property
+    def peer_changes(self):
+        return getattr(self.inner, "peer_changes", None)
 
     def drain(self, max_wait_s: float = 1.0) -> None:
         """Deliver what is still queued towards the controller (at its due times, at most

@@ -50,6 +50,91 @@ class SetpointLimits:
 
 
 @dataclass(frozen=True)
+class StateLimits:
+    """Plausible ranges of a received state (controller side); anything outside, or not finite,
+    is rejected, never clamped. Coarse on purpose: they catch forged and corrupted values, not
+    a vehicle in trouble (the plant node stops a run at 60 deg of tilt).
+
+    Attributes
+    ----------
+    angle_max_rad : float
+        Largest |roll|, |pitch|, rad (ATTITUDE's range is -pi..pi).
+    yaw_max_rad : float
+        Largest |yaw|, rad (the plant sends its yaw unwrapped).
+    rate_max_rad_s : float
+        Largest |body rate|, rad/s.
+    position_max_m, velocity_max_mps : float
+        Largest |NED position|, m, and |velocity|, m/s, per axis.
+    pixel_max_px : float
+        Largest |pixel coordinate| of a visible feature, px.
+    """
+
+    angle_max_rad: float = math.pi
+    yaw_max_rad: float = 100.0
+    rate_max_rad_s: float = 100.0
+    position_max_m: float = 1e6
+    velocity_max_mps: float = 1e3
+    pixel_max_px: float = 1e6
+
+
+def state_problem(msg, limits: StateLimits) -> str | None:
+    """Why a state message (ATTITUDE, LOCAL_POSITION_NED, IMAGE_FEATURES) must not be used, or
+    None: ``non_finite_state`` (NaN or inf in a field the controller uses), ``state_out_of_range``,
+    ``bad_feature_count``."""
+    mid = msg.get_msgId()
+    if mid == mav.MAVLINK_MSG_ID_ATTITUDE:
+        ang = (msg.roll, msg.pitch)
+        rates = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+        if not all(math.isfinite(v) for v in (*ang, msg.yaw, *rates)):
+            return "non_finite_state"
+        if (max(map(abs, ang)) > limits.angle_max_rad or abs(msg.yaw) > limits.yaw_max_rad
+                or max(map(abs, rates)) > limits.rate_max_rad_s):
+            return "state_out_of_range"
+        return None
+    if mid == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+        pos, vel = (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz)
+        if not all(math.isfinite(v) for v in (*pos, *vel)):
+            return "non_finite_state"
+        if max(map(abs, pos)) > limits.position_max_m or max(map(abs, vel)) > limits.velocity_max_mps:
+            return "state_out_of_range"
+        return None
+    if mid == mav.MAVLINK_MSG_ID_IMAGE_FEATURES:
+        if msg.count > MAX_FEATURES:
+            return "bad_feature_count"
+        if msg.count >= 1 and msg.visible & 1:
+            px = (msg.u[0], msg.v[0])
+            if not all(math.isfinite(v) for v in px):
+                return "non_finite_state"
+            if max(map(abs, px)) > limits.pixel_max_px:
+                return "state_out_of_range"
+        return None
+    return "not_a_state"
+
+
+def state_time_usec(msg) -> int:
+    """The time a state message carries, us (ATTITUDE / LOCAL_POSITION_NED: ms resolution)."""
+    if msg.get_msgId() == mav.MAVLINK_MSG_ID_IMAGE_FEATURES:
+        return int(msg.time_usec)
+    return int(msg.time_boot_ms) * 1000
+
+
+def is_whole(v: float) -> bool:
+    """True for a finite float with an integer value (a COMMAND_LONG parameter that is an id or
+    a count)."""
+    return math.isfinite(v) and float(v).is_integer()
+
+
+def diagnostics_problem(msg) -> str | None:
+    """``bad_diagnostics`` when an IBVS_DIAGNOSTICS field is infinite or a norm is negative (NaN
+    means "absent" and is accepted), else None."""
+    norms = (msg.theta_hat_norm, msg.e_norm)
+    values = (*norms, *msg.e1)
+    if any(math.isinf(v) for v in values) or any(v < 0 for v in norms):
+        return "bad_diagnostics"
+    return None
+
+
+@dataclass(frozen=True)
 class Setpoint:
     """A validated setpoint, ready for the plant side.
 

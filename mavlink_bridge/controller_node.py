@@ -15,6 +15,16 @@ waiting on the link is read before stepping, and only the newest complete state 
 controller that fell behind (a CPU stall in real time) answers the present, not a backlog
 (``states_skipped`` counts the others; in lockstep there is never more than one).
 
+Input validation: the link accepts frames from the vehicle's system and component only (and, with
+signing on, verified ones); every state field the controller uses must be finite and plausible
+(:class:`codec.StateLimits`), the three messages of a state must carry the same time, and a
+state's stamp must be newer than the last one stepped on and not further ahead of it than
+``stamp_window_s`` plus ``max_speed`` times the wall-clock time since (the first state: at most
+``first_stamp_max_s``). Anything else is counted in the link's rejections (``non_finite_state``,
+``state_out_of_range``, ``bad_feature_count``, ``future_stamp``, ``stale_state``, ...) and never
+stepped on. Only a HEARTBEAT with MAV_STATE_POWEROFF from the vehicle's ids (signed, when signing
+is on) ends the run.
+
 Feature lost from view: when IMAGE_FEATURES clears the visible bit the controller gets
 ``Measurement.pixel = None`` (the controller library then holds position and yaw without the
 image term) and the node logs ``feature_lost`` / ``feature_regained`` with the state's time.
@@ -46,11 +56,12 @@ from pathlib import Path
 
 from mavlink_bridge import codec
 from run_core.jsonio import write_json
+from run_core.stats import BoundedLog, Samples
 
 log = logging.getLogger("helivs.controller")
 mav = codec.mav
 EXIT_DONE, EXIT_SILENT, EXIT_BAD_COMMAND = 0, 3, 4
-_MAX_BATCH = 64          # chunks read without waiting before the controller steps
+_BATCH_BUDGET_S = 0.005  # longest the controller reads what is waiting before it steps, s
 _STATE = {mav.MAVLINK_MSG_ID_ATTITUDE: "att", mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "pos",
           mav.MAVLINK_MSG_ID_IMAGE_FEATURES: "feat"}
 
@@ -86,6 +97,14 @@ class ControllerNodeConfig:
     limits: codec.SetpointLimits = field(default_factory=codec.SetpointLimits)
     max_gap_s: float | None = None
     stats_path: Path | None = None
+    #: plausible ranges of the state fields used
+    state_limits: codec.StateLimits = field(default_factory=codec.StateLimits)
+    #: largest stamp of the first state, s
+    first_stamp_max_s: float = 86400.0
+    #: a state may be ahead of the last one by this much plus max_speed x the wall time since, s
+    stamp_window_s: float = 1.0
+    #: fastest plausible simulation speed, simulation s per wall s
+    max_speed: float = 100.0
 
 
 class ControllerNode:
@@ -100,7 +119,10 @@ class ControllerNode:
 
     def __init__(self, link, controller, cfg: ControllerNodeConfig):
         self.link, self.ctrl, self.cfg = link, controller, cfg
+        link.expect_peer(cfg.target)
         self.fresh: dict[str, object] = {}
+        self._fresh_t = -1                   # time [us] of the state being collected in ``fresh``
+        self._stepped_wall = 0.0             # monotonic clock when the last state was stepped on
         self.ready: dict | None = None       # the newest complete state, stepped on after the batch
         self.states_skipped = 0              # complete states superseded before they were stepped on
         self.last_stamp = -1
@@ -108,9 +130,10 @@ class ControllerNode:
         self.steps = 0
         self.pending_intervals: dict[int, int] = {}      # message id -> requests sent
         self.message = ""
-        self.compute_s: list[float] = []     # per step: complete state -> setpoint sent, s
-        self.step_s: list[float] = []        # per step: controller.step alone, s
-        self.events: list[dict] = []
+        self.compute_us = Samples()          # per step: complete state -> setpoint sent, us
+        self.step_us = Samples()             # per step: controller.step alone, us
+        self._over = {"compute_us": 0, "step_us": 0}   # steps longer than the period
+        self.events: list[dict] = BoundedLog()
         self.clock_offset = 0.0              # s the controller's clock lags the stamps (max_gap_s)
         self.feature_visible: bool | None = None
         self.status: int | None = None
@@ -136,15 +159,11 @@ class ControllerNode:
             if self.cfg.stats_path is not None and now >= self._next_stats:
                 self.write_stats()
                 self._next_stats = now + 0.5
-            batch = self.link.poll(min(next_hb - now, 0.05))
-            for _ in range(_MAX_BATCH):                  # and whatever else is already waiting
-                more = self.link.poll(0.0) if batch else None
-                if not more:
-                    break
-                batch.extend(more)
+            # the first chunk within the wait, then whatever else is already waiting
+            batch = self.link.drain(min(next_hb - now, 0.05), budget_s=_BATCH_BUDGET_S)
             for m in batch:
-                if m.get_srcSystem() != self.cfg.target[0]:
-                    self.link.reject("wrong_source")
+                if (m.get_srcSystem(), m.get_srcComponent()) != self.cfg.target:
+                    self.link.reject("wrong_source")      # (the link filters these already)
                     continue
                 if heard is None:
                     self.pending_intervals = {mid: 0 for mid in _STATE}
@@ -161,13 +180,25 @@ class ControllerNode:
     def _handle(self, m) -> int | None:
         mid = m.get_msgId()
         if mid in _STATE:
+            bad = codec.state_problem(m, self.cfg.state_limits)
+            if bad is not None:
+                self.link.reject(bad)
+                return None
+            t_us = codec.state_time_usec(m)
+            if self.fresh and abs(t_us - self._fresh_t) >= 1000:   # part of another state
+                self.fresh = {}
+            if not self.fresh:
+                self._fresh_t = t_us
             self.fresh[_STATE[mid]] = m
             if len(self.fresh) == 3:              # a complete state; a newer one replaces it
                 if self.ready is not None:
                     self.states_skipped += 1
                 self.ready, self.fresh = self.fresh, {}
         elif mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
-            if m.get_srcComponent() == self.cfg.target[1] and m.system_status == mav.MAV_STATE_POWEROFF:
+            if m.system_status == mav.MAV_STATE_POWEROFF:
+                if self.link.cfg.signing_key is not None and not getattr(m, "_signed", False):
+                    self.link.reject("unsigned")          # (the link drops these already)
+                    return None
                 return self._exit(EXIT_DONE, f"vehicle ended the run after {self.steps} steps")
         elif mid == mav.MAVLINK_MSG_ID_COMMAND_ACK and m.command == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
             self.pending_intervals.clear()
@@ -182,7 +213,19 @@ class ControllerNode:
         if stamp <= self.last_stamp:
             if stamp == self.last_stamp and self.last_reply:
                 self.link.send(*self.last_reply)
+            elif stamp < self.last_stamp:
+                self.link.reject("stale_state")
             return None
+        now = time.monotonic()
+        if self.last_stamp < 0:
+            limit = self.cfg.first_stamp_max_s * 1e6
+        else:
+            ahead = self.cfg.stamp_window_s + self.cfg.max_speed * (now - self._stepped_wall)
+            limit = self.last_stamp + ahead * 1e6
+        if stamp > limit:
+            self.link.reject("future_stamp")
+            return None
+        self._stepped_wall = now
         t0 = time.perf_counter()
         meas = codec.measurement(att, pos, feat)
         self._watch(meas)
@@ -203,8 +246,8 @@ class ControllerNode:
                                                 f"{meas.t:.3f} s; nothing sent")
         reply = [codec.setpoint_message(cmd, stamp, self.cfg.mode, self.cfg.limits, self.cfg.target)]
         self.link.send(*reply)             # first, so that the plant steps while we do the rest
-        self.compute_s.append(time.perf_counter() - t0)
-        self.step_s.append(t1 - t0)
+        self._time("compute_us", (time.perf_counter() - t0) * 1e6)
+        self._time("step_us", (t1 - t0) * 1e6)
         if self.cfg.diagnostics:
             trace = getattr(self.ctrl, "trace", None)      # the cheap per-step subset, if offered
             reply.append(codec.diagnostics_message(trace() if trace else self.ctrl.diagnostics(), stamp))
@@ -227,23 +270,26 @@ class ControllerNode:
         self.events.append({"t_s": round(t, 6), "event": name, **info})
         log.warning("t = %.3f s: %s %s", t, name, info.get("detail", ""))
 
+    def _time(self, name: str, us: float) -> None:
+        getattr(self, name).add(us)
+        if us > self.cfg.period_s * 1e6:
+            self._over[name] += 1
+
     def stats(self) -> dict:
         """Timing, link and event statistics so far (JSON-ready)."""
-        import numpy as np
-
-        def pct(xs):
-            if not xs:
+        def pct(name):
+            a = getattr(self, name)
+            if not a:
                 return None
-            a = np.asarray(xs) * 1e6
-            return {"n": int(a.size), "p50": float(np.median(a)), "p99": float(np.percentile(a, 99)),
-                    "max": float(a.max()), "mean": float(a.mean()),
-                    "over_period": int((a > self.cfg.period_s * 1e6).sum())}
+            return {"n": a.n, "p50": a.median(), "p99": a.percentile(99), "max": a.max, "mean": a.mean(),
+                    "over_period": self._over[name]}
         return {"pid": os.getpid(), "started_unix_s": self._wall0, "steps": self.steps,
                 "last_stamp_s": self.last_stamp / 1e6 if self.last_stamp >= 0 else None,
-                "period_s": self.cfg.period_s, "compute_us": pct(self.compute_s),
-                "step_us": pct(self.step_s), "frames_sent": self.link.frames_sent,
+                "period_s": self.cfg.period_s, "compute_us": pct("compute_us"),
+                "step_us": pct("step_us"), "frames_sent": self.link.frames_sent,
                 "frames_received": self.link.frames_received, "rejected": self.link.rejected,
-                "rejections": dict(self.link.rejections), "events": list(self.events),
+                "rejections": dict(self.link.rejections), "foreign_heartbeats": self.link.foreign_heartbeats,
+                "events": list(self.events),
                 "clock_offset_s": self.clock_offset, "states_skipped": self.states_skipped,
                 "exit_status": self.status, "message": self.message}
 

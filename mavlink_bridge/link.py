@@ -1,16 +1,32 @@
-"""A MAVLink 2 endpoint over a transport: framing (pymavlink), signing, rejection counts, tlog.
+"""A MAVLink 2 endpoint over a transport: framing, signing, peer binding, rejection counts, tlog.
 
-Received bytes go through pymavlink's parser in robust mode; whatever is not a valid, accepted
-frame is dropped and counted by reason in :attr:`Link.rejections` (no exception escapes
-:meth:`Link.poll`). Reasons counted here: ``garbage`` (bytes outside frames), ``truncated`` (a
-datagram ending inside a frame), ``bad_crc``, ``malformed``, ``unknown_id``, ``unsigned`` and
-``bad_signature`` (signing on). The nodes add their own (``wrong_source``, invalid setpoints) with
-:meth:`Link.reject`.
+Receiving: the link cuts received bytes into frames itself (by their length fields, as pymavlink's
+parser does) and checks each frame, cheapest test first, before pymavlink decodes it; whatever
+fails is dropped and counted by reason in :attr:`Link.rejections` (no exception escapes
+:meth:`Link.poll`). The work per frame is bounded: a run of bytes outside frames is skipped with
+one ``bytes.find``, the header, CRC (fastcrc) and HMAC (hashlib) are C code, and only frames that
+passed every check are decoded. In order:
+
+``garbage`` (bytes outside frames, one count per run), ``truncated`` (a datagram ending inside a
+frame), ``malformed`` (unknown incompatibility flags, a payload pymavlink cannot decode),
+``unknown_id``, ``bad_crc``, ``mavlink1`` (a MAVLink 1 frame, unless ``allow_mavlink1``), then with
+signing on ``unsigned``, ``bad_signature`` (HMAC), ``replay`` (timestamp not newer than the
+last one of its stream), ``timestamp_too_old`` (a new stream more than 60 s behind our signing
+clock, pymavlink's rule), ``timestamp_too_new`` (more than ``signing_window_s`` ahead of our wall
+clock), and, once a node has named its peer (:meth:`expect_peer`), ``wrong_source`` (another
+system/component; HEARTBEATs of other ids are counted in :attr:`foreign_heartbeats` instead: a
+GCS or a router on the link is not an attack). The transport may add ``wrong_address``
+(:mod:`mavlink_bridge.transport`).
+
+Peer binding: a chunk that held at least one frame that passed every check above (so: parsed,
+from the expected ids and, with signing on, verified and fresh) confirms its source address to
+the transport (``confirm_source``): a listening UDP socket answers only that address. Garbage,
+strangers, unsigned or replayed frames never change where we send.
 
 Signing (MAVLink 2, 32-byte shared key): outgoing frames are signed; incoming frames must carry a
-valid signature with a fresh timestamp. pymavlink 2.4.50 records a stream's timestamp before it
-compares the signature, so one forged frame with a far-future timestamp would lock the genuine
-peer out; :class:`_VerifiedMAVLink` checks the HMAC first.
+valid signature with a fresh timestamp. The HMAC is checked before anything is recorded about a
+stream (pymavlink 2.4.50 records a stream's timestamp before it compares the signature, so one
+forged frame with a far-future timestamp would lock the genuine peer out).
 
 tlog: every frame sent and every frame received (accepted or not) is appended to the tlog as
 pymavlink writes it: an 8-byte big-endian wall-clock time in us, then the raw frame. The file is
@@ -20,6 +36,7 @@ from __future__ import annotations
 
 import collections
 import hashlib
+import hmac
 import os
 import struct
 import time
@@ -30,7 +47,12 @@ from mavlink_bridge import dialect
 
 mav = dialect.load()
 _SIGNED = mav.MAVLINK_IFLAG_SIGNED
+_V1, _V2 = mav.PROTOCOL_MARKER_V1, mav.PROTOCOL_MARKER_V2
+_SIG_LEN = mav.MAVLINK_SIGNATURE_BLOCK_LEN
 _EPOCH_2015 = 1420070400          # signing timestamps count 10 us units since 2015-01-01 UTC
+_NEW_STREAM_LAG = 6000 * 1000     # pymavlink: a new stream may be at most 60 s behind our clock
+_HEARTBEAT = mav.MAVLINK_MSG_ID_HEARTBEAT
+_CRC_EXTRA = {mid: cls.crc_extra for mid, cls in mav.mavlink_map.items()}
 KEY_ENV = "HELIVS_MAVLINK_KEY"
 
 
@@ -51,6 +73,11 @@ def load_key(path: str | os.PathLike | None = None, env: str | None = None) -> b
     return key
 
 
+def signing_clock() -> int:
+    """Now, in MAVLink 2 signing units (10 us since 2015-01-01 UTC)."""
+    return int((time.time() - _EPOCH_2015) * 1e5)
+
+
 @dataclass(frozen=True)
 class LinkConfig:
     """Identity and security of one endpoint.
@@ -65,6 +92,10 @@ class LinkConfig:
         MAVLink 2 signing link id of our outgoing frames.
     tlog : path or None
         File that receives every frame on the link.
+    allow_mavlink1 : bool
+        Accept MAVLink 1 frames (unsigned links only: MAVLink 1 has no signature). Default: rejected.
+    signing_window_s : float
+        Largest lead of a signed frame's timestamp over our wall clock, s.
     """
 
     sysid: int
@@ -72,14 +103,17 @@ class LinkConfig:
     signing_key: bytes | None = None
     link_id: int = 0
     tlog: Path | None = None
+    allow_mavlink1: bool = False
+    signing_window_s: float = 60.0
 
 
 class _VerifiedMAVLink(mav.MAVLink):
+    """pymavlink's MAVLink, with the signature check done by :class:`Link` before decoding."""
+
+    verdict = False
+
     def check_signature(self, msgbuf, srcSystem, srcComponent):  # noqa: N803 - pymavlink's names
-        digest = hashlib.sha256(self.signing.secret_key + bytes(msgbuf[:-6])).digest()[:6]
-        if digest != bytes(msgbuf[-6:]):
-            return False
-        return super().check_signature(msgbuf, srcSystem, srcComponent)
+        return self.verdict
 
 
 class _Collector:
@@ -99,21 +133,35 @@ class Link:
     cfg : LinkConfig
     """
 
+    #: default wall-clock budget of one :meth:`drain` after its first chunk, s
+    DRAIN_BUDGET_S = 0.0005
+    #: most chunks one :meth:`drain` reads
+    DRAIN_MAX_CHUNKS = 4096
+
     def __init__(self, transport, cfg: LinkConfig):
         self.transport = transport
         self.cfg = cfg
         self._out = _Collector()
         self.mav = _VerifiedMAVLink(self._out, cfg.sysid, cfg.compid)
         self.mav.robust_parsing = True
+        self._key = cfg.signing_key
         if cfg.signing_key is not None:
             s = self.mav.signing
             s.secret_key, s.sign_outgoing, s.link_id = cfg.signing_key, True, cfg.link_id
-            s.timestamp = int((time.time() - _EPOCH_2015) * 1e5)
+            s.timestamp = signing_clock()
             s.allow_unsigned_callback = lambda _mav, _msgid: False
         self._tlog = open(cfg.tlog, "ab", buffering=0) if cfg.tlog else None
         self.rejections: collections.Counter[str] = collections.Counter()
         self.frames_sent = 0
         self.frames_received = 0
+        self.foreign_heartbeats = 0
+        #: (system, component) whose frames are accepted; None = any (set by the nodes)
+        self.peer_ids: tuple[int, int] | None = None
+        self._streams: dict[tuple[int, int, int], int] = {}   # signing stream -> last timestamp
+        self._rx = b""                      # stream transports: the start of a frame still arriving
+        self._confirm = getattr(transport, "confirm_source", None)
+        if hasattr(transport, "on_reject"):
+            transport.on_reject = self.reject
 
     def __enter__(self) -> "Link":
         return self
@@ -130,6 +178,10 @@ class Link:
         """Count a message the node refused (never acted upon)."""
         self.rejections[reason] += 1
 
+    def expect_peer(self, ids: tuple[int, int] | None) -> None:
+        """Accept frames from (system, component) ``ids`` only (None: from anyone)."""
+        self.peer_ids = None if ids is None else (int(ids[0]), int(ids[1]))
+
     def send(self, *msgs) -> None:
         """Encode ``msgs`` (pymavlink objects) and send them as one chunk."""
         for m in msgs:
@@ -144,39 +196,136 @@ class Link:
         data = self.transport.recv(timeout)
         if not data:
             return []
-        out, logged = [], []
-        for m in self.mav.parse_buffer(data) or ():
-            buf = m.get_msgbuf()
-            if m.get_type() == "BAD_DATA":
-                reason = self._classify(m)
-                if reason != "garbage":
-                    logged.append(bytes(buf))
-                self.rejections[reason] += 1
-                continue
-            logged.append(bytes(buf))
-            if m.get_msgId() == mav.MAVLINK_MSG_ID_UNKNOWN:
-                self.rejections["unknown_id"] += 1
-                continue
-            out.append(m)
-        if self.transport.datagram and self.mav.buf_len() > 0:
-            self.rejections["truncated"] += 1
-            self.mav.buf, self.mav.buf_index = bytearray(), 0
-            self.mav.expected_length = mav.HEADER_LEN_V1 + 2
-        self.frames_received += len(logged)
-        self._log(logged)
+        return self._ingest(data)
+
+    def drain(self, timeout: float, budget_s: float | None = None) -> list:
+        """Wait up to ``timeout`` s for a chunk, then read whatever else is already waiting, for
+        at most ``budget_s`` s of wall clock (default :attr:`DRAIN_BUDGET_S`) or
+        :attr:`DRAIN_MAX_CHUNKS` chunks; return the accepted messages, in order of arrival."""
+        data = self.transport.recv(timeout)
+        if data is None:
+            return []
+        out = self._ingest(data) if data else []
+        deadline = time.perf_counter() + (self.DRAIN_BUDGET_S if budget_s is None else budget_s)
+        for _ in range(self.DRAIN_MAX_CHUNKS):
+            data = self.transport.recv(0.0)
+            if data is None:
+                break
+            if data:
+                out.extend(self._ingest(data))
+            if time.perf_counter() >= deadline:
+                break
         return out
 
-    @staticmethod
-    def _classify(m) -> str:
-        reason = str(m.reason)
-        if reason.startswith("Bad prefix") or not m.data or m.data[0] not in (253, 254):
-            return "garbage"
-        if "CRC" in reason:
+    # --- receiving -----------------------------------------------------------------------
+    def _ingest(self, data: bytes) -> list:
+        """Frames of one chunk -> accepted messages; everything else counted."""
+        stream = not self.transport.datagram
+        if not isinstance(data, bytes):
+            data = bytes(data)
+        buf = self._rx + data if stream and self._rx else data
+        n, i = len(buf), 0
+        out, logged, confirmed = [], [], False
+        rej = self.rejections
+        while i < n:
+            b0 = buf[i]
+            if b0 != _V2 and b0 != _V1:
+                j2, j1 = buf.find(b"\xfd", i), buf.find(b"\xfe", i)
+                j = min(j for j in (j2, j1, n) if j >= 0)
+                rej["garbage"] += 1
+                i = j
+                continue
+            if b0 == _V2:
+                if n - i < 3:
+                    break
+                length = 12 + buf[i + 1] + (_SIG_LEN if buf[i + 2] & _SIGNED else 0)
+            else:
+                if n - i < 2:
+                    break
+                length = 8 + buf[i + 1]
+            if n - i < length:
+                break
+            frame = buf[i:i + length]
+            i += length
+            logged.append(frame)
+            m = self._check(frame)
+            if isinstance(m, str):
+                if m == "foreign_heartbeat":
+                    self.foreign_heartbeats += 1
+                else:
+                    rej[m] += 1
+                continue
+            out.append(m)
+            confirmed = True
+        rest = buf[i:]
+        if stream:
+            self._rx = bytes(rest)          # < one frame (<= 280 bytes): a frame still arriving
+        elif rest:
+            rej["truncated"] += 1
+        self.frames_received += len(logged)
+        self._log(logged)
+        if confirmed and self._confirm is not None:
+            self._confirm()
+        return out
+
+    def _check(self, frame: bytes):
+        """One whole frame -> the decoded message, or the name of its rejection."""
+        if frame[0] == _V2:
+            flags = frame[2]
+            if flags & ~_SIGNED:
+                return "malformed"
+            hlen, src, comp = 10, frame[5], frame[6]
+            mid = frame[7] | (frame[8] << 8) | (frame[9] << 16)
+            signed = flags & _SIGNED
+        else:
+            hlen, src, comp, mid, signed = 6, frame[3], frame[4], frame[5], 0
+        extra = _CRC_EXTRA.get(mid)
+        if extra is None:
+            return "unknown_id"
+        end = len(frame) - (_SIG_LEN if signed else 0)
+        crc = mav.x25crc(frame[1:end - 2] + bytes((extra,))).crc
+        if crc != frame[end - 2] | (frame[end - 1] << 8):
             return "bad_crc"
-        if "signature" in reason:
-            signed = m.data[0] == 253 and len(m.data) > 2 and m.data[2] & _SIGNED
-            return "bad_signature" if signed else "unsigned"
-        return "malformed"
+        if hlen == 6 and not self.cfg.allow_mavlink1:
+            return "mavlink1"
+        if self._key is not None:
+            if not signed:
+                return "unsigned"
+            why = self._verify(frame, src, comp)
+            if why is not None:
+                return why
+        if self.peer_ids is not None and (src, comp) != self.peer_ids:
+            return "foreign_heartbeat" if mid == _HEARTBEAT else "wrong_source"
+        self.mav.verdict = bool(signed) and self._key is not None
+        try:
+            m = self.mav.decode(bytearray(frame))
+        except Exception:  # noqa: BLE001 - pymavlink raises MAVError and, on odd payloads, others
+            return "malformed"
+        finally:
+            self.mav.verdict = False
+        if m.get_msgId() == mav.MAVLINK_MSG_ID_UNKNOWN:
+            return "unknown_id"
+        return m
+
+    def _verify(self, frame: bytes, src: int, comp: int) -> str | None:
+        """Signature of a signed frame: None when valid and fresh, else the rejection."""
+        digest = hashlib.sha256(self._key + frame[:-6]).digest()[:6]
+        if not hmac.compare_digest(digest, frame[-6:]):
+            return "bad_signature"
+        link_id = frame[-13]
+        stamp = int.from_bytes(frame[-12:-6], "little")
+        key = (link_id, src, comp)
+        last = self._streams.get(key)
+        if last is not None and stamp <= last:
+            return "replay"
+        signing = self.mav.signing
+        if last is None and stamp + _NEW_STREAM_LAG < signing.timestamp:
+            return "timestamp_too_old"
+        if stamp > signing_clock() + self.cfg.signing_window_s * 1e5:
+            return "timestamp_too_new"
+        self._streams[key] = stamp
+        signing.timestamp = max(signing.timestamp, stamp)
+        return None
 
     def _log(self, frames: list[bytes]) -> None:
         if self._tlog is not None and frames:

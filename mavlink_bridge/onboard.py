@@ -68,11 +68,13 @@ class FailsafeEpisode:
     last_setpoint_t_s: float | None
     descent_t_s: float | None = None
     recovered_t_s: float | None = None
+    timeout_s: float | None = None      # the setpoint timeout in effect when it fired
 
     def record(self) -> dict:
         """The episode as summary.json lists it."""
         return {"t_fire_s": self.t_fire_s, "cause": self.cause, "last_setpoint_t_s": self.last_setpoint_t_s,
-                "descent_t_s": self.descent_t_s, "recovered_t_s": self.recovered_t_s}
+                "descent_t_s": self.descent_t_s, "recovered_t_s": self.recovered_t_s,
+                "timeout_s": self.timeout_s}
 
 
 class InverseDynamics:

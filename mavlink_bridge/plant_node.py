@@ -9,7 +9,12 @@ zero-order hold over [t_k, t_k + h) and steps the FMU by h.
 - lockstep: the FMU steps only once the setpoint stamped t_k has arrived. None within
   ``setpoint_timeout_s`` (wall clock) -> failsafe.
 - realtime: step k starts at wall time t0 + t_k; the latest valid setpoint is held; when it is
-  older than ``setpoint_timeout_s`` (simulation time minus its stamp) -> failsafe.
+  older than the setpoint timeout (simulation time minus its stamp) -> failsafe. The timeout is
+  ``setpoint_timeout_s`` when set; by default it follows the measured schedule (see
+  :meth:`PlantNode.setpoint_timeout`): min(``adaptive_max_s``, max(``adaptive_floor_s``,
+  ``adaptive_factor`` x D)), D the largest disturbance seen lately (a step's lateness, or a
+  setpoint gap that closed again without a failsafe), decaying with a half-life of
+  ``adaptive_half_life_s``. A loaded machine raises it; a dead peer never does.
 - Failsafe (:mod:`mavlink_bridge.onboard`): logged with its time and cause; hover-hold with level
   attitude, then a controlled descent; the run ends ``failsafe.duration_s`` after it fired. By
   default it is latched. With ``recover=True`` (real time, used by ``helivs hil``) the node keeps
@@ -24,7 +29,16 @@ zero-order hold over [t_k, t_k + h) and steps the FMU by h.
 
 Only setpoints of the configured mode, from the configured controller ids, targeting us, inside
 the declared limits and answering a published state are applied; everything else is counted in
-``summary.json: rejected_messages`` and ``rejections``. Records go through run_core.results.RunRecorder
+``summary.json: rejected_messages`` and ``rejections``. The link accepts frames from the
+controller's ids only (and, on UDP, answers only the address such a frame came from); the node
+validates every field it acts on (setpoints, COMMAND_LONG parameters, diagnostics stamps) and
+counts what it refuses; nothing a peer sends raises. The link is drained each time it is served
+(everything waiting, within a small wall-clock budget), so a flood delays a setpoint by at most
+one period.
+
+A run's ``reason`` tells the truth about failsafes: one that fired and was still being flown
+when the run reached its end makes the run ``diverged`` with a reason naming it; recovered
+episodes are named after "completed". Records go through run_core.results.RunRecorder
 (trajectory.csv, summary.json, plots); every frame goes to DIR/link.tlog.
 """
 from __future__ import annotations
@@ -45,11 +59,14 @@ from mavlink_bridge.pacer import RealtimePacer
 from run_core.direct import divergence_reason, steps_per_second
 from run_core.results import RunRecorder
 from run_core.scenario import Scenario
+from run_core.stats import BoundedLog, Samples
 
 log = logging.getLogger("helivs.bridge")
 mav = codec.mav
 _SETPOINT_ID = {"torque": mav.MAVLINK_MSG_ID_THRUST_TORQUE_SETPOINT,
                 "rate": mav.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET}
+_MAX_MSG_ID = 1 << 24           # MAVLink 2 message ids are 24 bits
+_MAX_INTERVAL_US = 1e9          # SET_MESSAGE_INTERVAL: longer than 1000 s is not a rate
 
 
 @dataclass
@@ -65,7 +82,8 @@ class PlantNodeConfig:
     controller_ids : (int, int)
         (system, component) id whose setpoints are accepted.
     setpoint_timeout_s : float or None
-        None: 1.0 s of wall clock in lockstep, 0.1 s of setpoint age in realtime.
+        None: 1.0 s of wall clock in lockstep; in realtime a setpoint age derived from the
+        measured schedule (``adaptive_*``, module docstring). A number: that, fixed.
     startup_timeout_s : float
         Longest wait for the controller's first setpoint, s.
     rate_time_constant_s : float
@@ -91,11 +109,25 @@ class PlantNodeConfig:
     #: real time: a step later than this (simulation s) shifts the schedule instead of being
     #: caught up by running steps back to back (None: always catch up)
     slip_after_s: float | None = None
+    #: real time, default timeout: lower bound, s of setpoint age
+    adaptive_floor_s: float = 0.1
+    #: real time, default timeout: multiple of the measured disturbance
+    adaptive_factor: float = 3.0
+    #: real time, default timeout: upper bound (a dead peer is caught within this), s
+    adaptive_max_s: float = 0.5
+    #: real time, default timeout: half-life of a measured disturbance, s of simulation time
+    adaptive_half_life_s: float = 10.0
+
+    @property
+    def adaptive(self) -> bool:
+        """True when the real-time setpoint timeout follows the measured schedule."""
+        return self.setpoint_timeout_s is None and self.mode != "lockstep"
 
     def timeout(self) -> float:
+        """The fixed timeout (lockstep: wall s; realtime: setpoint age); the adaptive one's floor."""
         if self.setpoint_timeout_s is not None:
             return self.setpoint_timeout_s
-        return 1.0 if self.mode == "lockstep" else 0.1
+        return 1.0 if self.mode == "lockstep" else self.adaptive_floor_s
 
 
 class ControllerLost(Exception):
@@ -114,6 +146,7 @@ class PlantNode:
 
     def __init__(self, link: Link, cfg: PlantNodeConfig):
         self.link, self.cfg = link, cfg
+        link.expect_peer(cfg.controller_ids)
         self.us = (link.cfg.sysid, link.cfg.compid)
         self.published = -1                 # stamp [us] of the newest published state
         self.setpoints: dict[int, codec.Setpoint] = {}
@@ -124,9 +157,8 @@ class PlantNode:
         self._rec = self._progress = None
         self._every = 1
         self.sent_at: dict[int, float] = {}
-        self.round_trips: list[float] = []
+        self.round_trips = Samples()        # state sent -> its setpoint back, us
         self.stale = 0
-        self.foreign_heartbeats = 0
         self.h = 0.0                        # control period, s (set by run)
         self.pacer: RealtimePacer | None = None   # the run's schedule (set by run)
         self.failsafe: FailsafeEpisode | None = None   # the failsafe being flown, if any
@@ -139,25 +171,34 @@ class PlantNode:
         #: optional (wall clock of step 0 [s]) -> None, called once when the loop starts
         self.on_loop_start = None
         #: what happened, in order: {"t_s", "event", ...} (failsafe fired / recovered / descent)
-        self.events: list[dict] = []
-        self.episodes: list[FailsafeEpisode] = []   # every failsafe episode, in order
+        self.events: list[dict] = BoundedLog()
+        self.episodes: list[FailsafeEpisode] = BoundedLog()   # failsafe episodes, in order
+        self.n_episodes = 0
+        self._last_episode: FailsafeEpisode | None = None
         self._blend: tuple | None = None    # (t_start, psi_hold) while blending back after recovery
         self._fresh = 0                     # consecutive new fresh setpoints during a failsafe
         self._fresh_stamp = -1
-        self.ages: list[float] = []         # real time: age of the applied setpoint per step, s
+        self.ages = Samples()               # real time: age of the applied setpoint per step, ms
+        self.disturbance = 0.0              # real time: decaying peak of the measured disturbance, s
+        self.disturbance_max = 0.0
+        self.timeout_max = 0.0              # largest setpoint timeout in effect, s
+        self._decay = 1.0
         #: simulation time of the step being executed, s (None before the loop starts)
         self.t_now: float | None = None
 
+    @property
+    def foreign_heartbeats(self) -> int:
+        """HEARTBEATs from other ids than the controller's (a GCS, a router)."""
+        return self.link.foreign_heartbeats
+
     # --- receiving -----------------------------------------------------------------------
     def service(self, timeout: float) -> None:
-        """Handle whatever arrives within ``timeout`` s (one chunk at most)."""
-        for m in self.link.poll(timeout):
-            mid, src = m.get_msgId(), (m.get_srcSystem(), m.get_srcComponent())
-            if src != self.cfg.controller_ids:
-                if mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
-                    self.foreign_heartbeats += 1
-                else:
-                    self.link.reject("wrong_source")
+        """Wait up to ``timeout`` s for a chunk, then handle it and everything else already waiting
+        (:meth:`Link.drain`: bounded wall-clock budget)."""
+        for m in self.link.drain(timeout):
+            mid = m.get_msgId()
+            if (m.get_srcSystem(), m.get_srcComponent()) != self.cfg.controller_ids:
+                self.link.reject("wrong_source")      # (the link filters these already)
             elif mid in _SETPOINT_ID.values():
                 self._on_setpoint(m, mid)
             elif mid == mav.MAVLINK_MSG_ID_IBVS_DIAGNOSTICS:
@@ -166,6 +207,13 @@ class PlantNode:
                 self._on_command(m)
 
     def _on_diagnostics(self, m) -> None:
+        if not 0 <= m.time_usec <= self.published:
+            self.link.reject("future_stamp")
+            return
+        bad = codec.diagnostics_problem(m)
+        if bad is not None:
+            self.link.reject(bad)
+            return
         self.diag_seen = True
         diag = codec.diagnostics_from_message(m)
         if self._pending is not None and self._pending[3] == m.time_usec:
@@ -183,25 +231,47 @@ class PlantNode:
             self.link.reject(sp)
         elif sp.stamp_usec > self.published:
             self.link.reject("future_stamp")
+        elif not self._is_state_stamp(sp.stamp_usec):
+            self.link.reject("unknown_stamp")
         elif self.latest is not None and sp.stamp_usec <= self.latest.stamp_usec:
             self.stale += 1
         else:
             self._flush()                  # a newer setpoint: the previous step's diagnostics are not coming
+            if (self.latest is not None and self.failsafe is None and self.t_now is not None
+                    and self.cfg.adaptive):
+                self._observe(self.t_now - self.latest.stamp_usec / 1e6)   # a gap that closed
             self.latest = sp
             self.setpoints = {sp.stamp_usec: sp}
             sent = self.sent_at.pop(sp.stamp_usec, None)
             if sent is not None:
-                self.round_trips.append(time.perf_counter() - sent)
+                self.round_trips.add((time.perf_counter() - sent) * 1e6)
+
+    def _is_state_stamp(self, stamp: int) -> bool:
+        """True when ``stamp`` [us] is the stamp of a step (as the setpoint type carries it)."""
+        if self.h <= 0:
+            return True
+        k = round(stamp / (self.h * 1e6))
+        expect = codec.stamp_usec(k * self.h)
+        if self.cfg.controller_mode == "rate":       # SET_ATTITUDE_TARGET carries milliseconds
+            expect = expect // 1000 * 1000
+        return k >= 0 and stamp == expect
 
     def _on_command(self, m) -> None:
         if (m.target_system, m.target_component) not in ((self.us[0], self.us[1]), (self.us[0], 0)):
+            self.link.reject("wrong_target")
             return
         result = mav.MAV_RESULT_UNSUPPORTED
-        if m.command == mav.MAV_CMD_SET_MESSAGE_INTERVAL and int(m.param1) in codec.STATE_MSG_IDS:
-            # every state message is published at the control rate; other rates are refused
-            period_us = round(self.h * 1e6)
-            result = (mav.MAV_RESULT_ACCEPTED if int(m.param2) in (0, period_us)
-                      else mav.MAV_RESULT_DENIED)
+        if m.command == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
+            msg_id, interval = m.param1, m.param2
+            if not all(codec.is_whole(v) for v in (msg_id, interval)) or not (
+                    0 <= msg_id < _MAX_MSG_ID and -1 <= interval <= _MAX_INTERVAL_US):
+                self.link.reject("bad_command_param")     # NaN, inf, fractions, out of range
+                result = mav.MAV_RESULT_DENIED
+            elif int(msg_id) in codec.STATE_MSG_IDS:
+                # every state message is published at the control rate; other rates are refused
+                period_us = round(self.h * 1e6)
+                result = (mav.MAV_RESULT_ACCEPTED if int(interval) in (0, period_us)
+                          else mav.MAV_RESULT_DENIED)
         self.link.send(mav.MAVLink_command_ack_message(m.command, result, 0, 0, m.get_srcSystem(),
                                                        m.get_srcComponent()))
 
@@ -218,6 +288,26 @@ class PlantNode:
         self.sent_at = {stamp: time.perf_counter()}
         self.link.send(*msgs)
         return stamp
+
+    # --- the setpoint timeout (real time) -------------------------------------------------
+    def setpoint_timeout(self) -> float:
+        """The setpoint timeout in effect: fixed, or (realtime default) derived from the measured
+        schedule: min(adaptive_max_s, max(adaptive_floor_s, adaptive_factor x disturbance))."""
+        cfg = self.cfg
+        if not cfg.adaptive:
+            return cfg.timeout()
+        return min(cfg.adaptive_max_s, max(cfg.adaptive_floor_s, cfg.adaptive_factor * self.disturbance))
+
+    def _observe(self, x: float) -> None:
+        """A measured disturbance of the schedule, s of simulation time."""
+        if x > self.disturbance:
+            self.disturbance = x
+            self.disturbance_max = max(self.disturbance_max, x)
+
+    def _decay_disturbance(self, late_wall_s: float) -> None:
+        """Once per real-time step: decay the peak, then observe the step's own lateness."""
+        self.disturbance *= self._decay
+        self._observe(late_wall_s * self.cfg.speed)
 
     def wait_setpoint(self, stamp: int, timeout: float) -> codec.Setpoint | None:
         """Serve the link until the setpoint answering ``stamp`` [us] arrives, or ``timeout`` s."""
@@ -256,6 +346,7 @@ class PlantNode:
                                  f"(over MAVLink use `helivs hil --impair` for link delay)")
         cfg, h = self.cfg, scenario.period_s
         self.h = h
+        self._decay = 0.5 ** (h / cfg.adaptive_half_life_s) if cfg.adaptive_half_life_s > 0 else 0.0
         self.pacer = RealtimePacer(h, cfg.speed, cfg.slip_after_s, self.service)
         vehicle = InverseDynamics.from_params({**PARAMETER_DEFAULTS, **scenario.plant_params},
                                               cfg.limits.thrust_max_n)
@@ -267,6 +358,8 @@ class PlantNode:
             with Plant(fmu_path or ensure_fmu(), scenario.plant_params) as plant:
                 diverged, reason = self._loop(plant, int(round(scenario.duration_s / h)), vehicle)
                 self._settle()
+            if not diverged:
+                diverged, reason = self._truthful_end()
         except ControllerLost as exc:
             diverged, reason = True, str(exc)
         except FMUError as exc:        # e.g. a parameter the FMU refuses (m <= 0): a bad scenario, not an outcome
@@ -310,7 +403,7 @@ class PlantNode:
                 self._record(t, y, None, None)
                 return True, bad
             if not lockstep:
-                self.pacer.wait(t)
+                self._decay_disturbance(self.pacer.wait(t))
             self.t_now = t
             if not lockstep and (self.failsafe is None or self._recover) and k > 0:
                 self.publish(y, t, heartbeat=k % self._every == 0)
@@ -320,7 +413,7 @@ class PlantNode:
                 self._record(t, y, None, None)
                 return True, fs.reason
             if sp is not None and not lockstep:
-                self.ages.append(t - sp.stamp_usec / 1e6)
+                self.ages.add((t - sp.stamp_usec / 1e6) * 1e3)
             cmd = self._command(sp, vehicle, y, t)
             if lockstep and sp is not None and sp.stamp_usec not in self.diags:
                 self._pending = (t, y, cmd, sp.stamp_usec)
@@ -414,25 +507,33 @@ class PlantNode:
             return self.wait_setpoint(stamp, self.cfg.timeout())
         self.service(0.0)
         sp = self.latest
-        if sp is None or t - sp.stamp_usec / 1e6 > self.cfg.timeout():
+        timeout = self.setpoint_timeout()
+        self.timeout_max = max(self.timeout_max, timeout)
+        if sp is None or t - sp.stamp_usec / 1e6 > timeout:
             return None
         return sp
 
     def _fire_failsafe(self, t: float, y: dict) -> FailsafeEpisode:
         last = None if self.latest is None else self.latest.stamp_usec / 1e6
+        timeout = self.setpoint_timeout()
         if self.cfg.mode == "lockstep":
-            cause = f"no setpoint for the state of t = {t:.3f} s within {self.cfg.timeout():g} s (wall clock)"
+            cause = f"no setpoint for the state of t = {t:.3f} s within {timeout:g} s (wall clock)"
+        elif last is None:
+            cause = f"no setpoint at all by t = {t:.3f} s (timeout {timeout:.3g} s)"
         else:
-            cause = f"the setpoint held (of t = {last:.3f} s) older than {self.cfg.timeout():g} s at t = {t:.3f} s"
+            cause = f"the setpoint held (of t = {last:.3f} s) older than {timeout:.3g} s at t = {t:.3f} s"
         log.warning("FAILSAFE at t = %.3f s: %s; hover-hold %g s then descend %g m/s",
                     t, cause, self.cfg.failsafe.hold_s, self.cfg.failsafe.descent_rate_mps)
         reason = (f"controller link lost: {cause}; failsafe (level hover-hold, then descent) flown "
                   f"for {self.cfg.failsafe.duration_s:g} s")
-        fs = FailsafeEpisode(t_fire_s=t, cause=cause, reason=reason, psi_hold=y["psi"], last_setpoint_t_s=last)
+        fs = FailsafeEpisode(t_fire_s=t, cause=cause, reason=reason, psi_hold=y["psi"], last_setpoint_t_s=last,
+                             timeout_s=timeout)
         self.failsafe = fs
         self._blend = None
         self._fresh, self._fresh_stamp = 0, -1 if self.latest is None else self.latest.stamp_usec
         self.episodes.append(fs)
+        self.n_episodes += 1
+        self._last_episode = fs
         self.events.append({"t_s": round(t, 6), "event": "failsafe_fired", "detail": cause})
         return fs
 
@@ -443,8 +544,23 @@ class PlantNode:
         except OSError:
             pass
 
+    def _truthful_end(self) -> tuple[bool, str]:
+        """(diverged, reason) of a loop that reached its last step: a failsafe still being flown
+        ends the run diverged, named; recovered episodes are named after "completed"."""
+        fs, t = self.failsafe, self.t_now
+        if fs is not None:
+            phase = "hover-hold" if fs.descent_t_s is None else "controlled descent"
+            return True, (f"controller link lost: {fs.cause}; the run ended at t = {t:.3f} s inside the "
+                          f"failsafe ({phase}, {t - fs.t_fire_s:.3f} s after it fired), never recovered")
+        if self.n_episodes:
+            fired = ", ".join(f"{e.t_fire_s:.3f}" for e in list(self.episodes)[:5])
+            more = "" if self.n_episodes <= 5 else f" and {self.n_episodes - 5} more"
+            return False, (f"completed; recovered from {self.n_episodes} failsafe episode"
+                           f"{'s' if self.n_episodes > 1 else ''} (fired at t = {fired}{more} s)")
+        return False, "completed"
+
     def _extra(self, scenario: Scenario, wall0: float) -> dict:
-        rt = np.asarray(self.round_trips) * 1e6
+        rt = self.round_trips
         extra = {
             "transport": "mavlink", "mode": self.cfg.mode, "controller_mode": self.cfg.controller_mode,
             "wall_time_s": time.perf_counter() - wall0, "scenario": scenario.name,
@@ -453,18 +569,30 @@ class PlantNode:
             "rejected_messages": self.link.rejected, "rejections": dict(self.link.rejections),
             "frames_sent": self.link.frames_sent, "frames_received": self.link.frames_received,
             "stale_setpoints": self.stale, "foreign_heartbeats": self.foreign_heartbeats,
-            "round_trip_us": ({"median": float(np.median(rt)), "p99": float(np.percentile(rt, 99)),
-                               "n": int(rt.size)} if rt.size else None),
+            "round_trip_us": ({"median": rt.median(), "p99": rt.percentile(99), "n": rt.n} if rt else None),
             "failsafe": self._failsafe_summary(),
         }
+        peer_changes = getattr(self.link.transport, "peer_changes", None)
+        if peer_changes is not None:
+            extra["peer_changes"] = peer_changes
+        if self.cfg.mode != "lockstep":
+            extra["setpoint_timeout"] = {
+                "rule": "adaptive" if self.cfg.adaptive else "fixed", "final_s": self.setpoint_timeout(),
+                "max_s": self.timeout_max, "disturbance_max_s": self.disturbance_max,
+                **({"floor_s": self.cfg.adaptive_floor_s, "cap_s": self.cfg.adaptive_max_s,
+                    "factor": self.cfg.adaptive_factor} if self.cfg.adaptive else {})}
         if self.episodes:
             extra["failsafe_episodes"] = [e.record() for e in self.episodes]
+            if self.episodes.dropped:
+                extra["failsafe_episodes_dropped"] = self.episodes.dropped
         if self.events:
             extra["events"] = list(self.events)
+            if self.events.dropped:
+                extra["events_dropped"] = self.events.dropped
         if self.ages:
-            age = np.asarray(self.ages) * 1e3
-            extra["setpoint_age_ms"] = {"median": float(np.median(age)), "p99": float(np.percentile(age, 99)),
-                                        "max": float(age.max()), "mean": float(age.mean()), "n": int(age.size)}
+            age = self.ages
+            extra["setpoint_age_ms"] = {"median": age.median(), "p99": age.percentile(99),
+                                        "max": age.max, "mean": age.mean(), "n": age.n}
         realtime = self.pacer.stats() if self.pacer is not None else None
         if realtime is not None:
             extra["realtime"] = realtime
@@ -477,7 +605,7 @@ class PlantNode:
 
     def _failsafe_summary(self) -> dict | None:
         """The episode that ended the run, else the last one (recovered), else None."""
-        last = self.failsafe if self.failsafe is not None else (self.episodes[-1] if self.episodes else None)
+        last = self.failsafe if self.failsafe is not None else self._last_episode
         if last is None:
             return None
         out = last.record()
@@ -489,7 +617,7 @@ class PlantNode:
         """During a recoverable failsafe: the setpoint to resume with, once ``recover_setpoints``
         new fresh ones have arrived on consecutive steps; else None."""
         sp = self.latest
-        if sp is None or t - sp.stamp_usec / 1e6 > self.cfg.timeout():
+        if sp is None or t - sp.stamp_usec / 1e6 > self.setpoint_timeout():
             self._fresh = 0
             return None
         if sp.stamp_usec != self._fresh_stamp:

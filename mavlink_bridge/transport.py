@@ -4,9 +4,17 @@ A transport moves opaque chunks of bytes; framing, signing and logging live in
 :mod:`mavlink_bridge.link`. ``datagram`` transports (UDP, memory) deliver chunks that each hold
 whole frames, so a parser may drop what is left of a chunk; stream transports (serial) do not.
 
-URLs (pymavlink spelling): ``udpin:HOST:PORT`` listens and answers the last sender,
+URLs (pymavlink spelling): ``udpin:HOST:PORT`` listens and answers its peer,
 ``udpout:HOST:PORT`` sends to HOST:PORT, ``serial:DEVICE:BAUD`` (or ``DEVICE:BAUD``) opens a
 serial device. Every transport is a context manager; ``close`` is idempotent.
+
+Peers (UDP): a listening socket does not answer whoever sent the last datagram. It remembers the
+source of each datagram (:attr:`UdpTransport.source`) and answers an address only once the link
+has confirmed it (``confirm_source``: the datagram held a frame that parsed, came from the
+expected ids and, with signing on, verified; :mod:`mavlink_bridge.link`). A ``udpout`` socket
+has its peer from the URL and drops datagrams from any other address, counted as
+``wrong_address`` through ``on_reject`` (the link sets it). ``recv(0)`` costs one non-blocking
+``recvfrom`` (no ``select``), so a link can drain a flood cheaply.
 """
 from __future__ import annotations
 
@@ -61,7 +69,7 @@ class UdpTransport(_Closing):
         Address to bind (``listen=True``; port 0 picks a free port, see :attr:`address`) or peer
         to send to (``listen=False``).
     listen : bool
-        udpin (bind, reply to the last sender) or udpout (send to host:port).
+        udpin (bind; answer the confirmed peer) or udpout (send to host:port, hear only it).
     """
 
     datagram = True
@@ -77,6 +85,14 @@ class UdpTransport(_Closing):
             self.peer = (socket.gethostbyname(host), port)
         self.listen = listen
         self.send_errors = 0
+        #: source address of the datagram ``recv`` returned last
+        self.source: tuple[str, int] | None = None
+        #: (reason) -> None, set by the link: counts a datagram dropped here
+        self.on_reject = None
+        #: how many times the peer was (re)bound by a confirmed datagram
+        self.peer_changes = 0
+        #: datagrams read (from any address)
+        self.datagrams_received = 0
 
     @property
     def address(self) -> tuple[str, int]:
@@ -93,16 +109,36 @@ class UdpTransport(_Closing):
             self.send_errors += 1
 
     def recv(self, timeout: float) -> bytes | None:
-        """One datagram, or None after ``timeout`` s."""
-        if not select.select([self.sock], [], [], max(timeout, 0.0))[0]:
-            return None
+        """One datagram, or None when none arrives within ``timeout`` s (0: do not wait).
+
+        udpout: a datagram from another address than the peer is dropped and counted
+        (``wrong_address``); ``b""`` is returned (something was read, nothing to parse).
+        """
         try:
-            data, addr = self.sock.recvfrom(self.max_datagram)
+            data, addr = self.sock.recvfrom(self.max_datagram, socket.MSG_DONTWAIT)
+        except (BlockingIOError, InterruptedError):
+            if timeout <= 0 or not select.select([self.sock], [], [], timeout)[0]:
+                return None
+            try:
+                data, addr = self.sock.recvfrom(self.max_datagram, socket.MSG_DONTWAIT)
+            except OSError:
+                return None
         except OSError:
             return None
-        if self.listen:
-            self.peer = addr
+        self.datagrams_received += 1
+        if not self.listen and addr != self.peer:
+            if self.on_reject is not None:
+                self.on_reject("wrong_address")
+            return b""
+        self.source = addr
         return data
+
+    def confirm_source(self, addr: tuple[str, int] | None = None) -> None:
+        """The datagram last returned (or from ``addr``) came from our peer: answer it from now on."""
+        addr = self.source if addr is None else addr
+        if self.listen and addr is not None and addr != self.peer:
+            self.peer = addr
+            self.peer_changes += 1
 
     def close(self) -> None:
         self.sock.close()

@@ -4,6 +4,12 @@ The recorder is transport-agnostic: the direct loop and the MAVLink plant node b
 one row per control period. The CSV is line-buffered: every row reaches the OS as one whole
 line when it is recorded, so a killed process loses no recorded row (and leaves no half line);
 ``finish`` always writes the summary.
+
+Memory is bounded whatever the run's length: the summary's figures are kept as streaming values
+(last row, time to 1 px, height error), and the rows the figures are drawn from sit in a
+fixed-size array of ``PLOT_ROWS`` rows. A run with more rows keeps every 2nd, then every 4th, ...
+row (and always the last), so the figures of runs up to ``PLOT_ROWS`` rows (a 65 s run at 500 Hz)
+are drawn from every row, as before, and longer runs from at least ``PLOT_ROWS / 2`` of them.
 """
 from __future__ import annotations
 
@@ -27,6 +33,9 @@ INPUT_COLUMNS = ("u", "tau_x", "tau_y", "tau_z")
 DIAG_COLUMNS = ("theta_hat_norm", "e_norm", "e1_u", "e1_v")
 COLUMNS = ("t",) + STATE_COLUMNS + INPUT_COLUMNS + ("image_error_px",) + DIAG_COLUMNS
 
+
+#: Rows held for the figures (6.5 MB); longer runs are decimated by 2 each time it fills up.
+PLOT_ROWS = 1 << 15
 
 #: One CSV row: %r of a float is its shortest exact decimal form (round-trips bit for bit).
 _ROW_FORMAT = ",".join(["%r"] * len(COLUMNS)) + "\n"
@@ -71,10 +80,13 @@ class RunRecorder:
     targets : Targets
         What the run is scored against.
     trajectory : bool
-        False: keep the rows in memory only (no trajectory.csv), e.g. for campaigns.
+        False: no trajectory.csv (e.g. for campaigns); the summary and figures are the same.
+    plot_rows : int
+        Rows held for the figures (module docstring).
     """
 
-    def __init__(self, out_dir: str | Path, targets: Targets, trajectory: bool = True):
+    def __init__(self, out_dir: str | Path, targets: Targets, trajectory: bool = True,
+                 plot_rows: int = PLOT_ROWS):
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.targets = targets
@@ -83,9 +95,14 @@ class RunRecorder:
             self._csv = open(self.out_dir / "trajectory.csv", "w", encoding="ascii", newline="\n",
                              buffering=1)
             self._csv.write(",".join(COLUMNS) + "\n")
-        self._rows: list[tuple[float, ...]] = []
+        self._plot = np.empty((max(2, plot_rows), len(COLUMNS)))   # rows for the figures
+        self._held = 0                      # rows of _plot in use
+        self._stride = 1                    # row k is held when k % stride == 0
+        self._count = 0                     # rows recorded
+        self._first_t: float | None = None
+        self._last: tuple[float, ...] | None = None
         self._last_above_1px: float | None = None
-        self._ever_below = False
+        self._first_after_above: float | None = None   # t of the first row after the last >= 1 px
         self._max_dz = 0.0
 
     def record(self, t: float, outputs: dict, command: Command | None, diag: dict | tuple | None) -> float:
@@ -99,13 +116,39 @@ class RunRecorder:
             inputs = (command.u, command.tau[0], command.tau[1], command.tau[2])
         row = ((float(t),) + tuple([float(outputs[c]) for c in STATE_COLUMNS])
                + tuple([float(v) for v in inputs]) + (err,) + tuple(map(float, diag_row(diag))))
-        self._rows.append(row)
         if self._csv is not None:
             self._csv.write(_ROW_FORMAT % row)
+        self._hold(row)
         if not err < 1.0:          # NaN (not visible) counts as not converged
             self._last_above_1px = t
+            self._first_after_above = None
+        elif self._first_after_above is None:
+            self._first_after_above = row[0]
         self._max_dz = max(self._max_dz, abs(outputs["z"] - self.targets.z_bar))
         return err
+
+    def _hold(self, row: tuple[float, ...]) -> None:
+        k, self._count = self._count, self._count + 1
+        if self._first_t is None:
+            self._first_t = row[0]
+        self._last = row
+        if k % self._stride:
+            return
+        if self._held == len(self._plot):   # full: keep every other row, hold half as often
+            half = self._plot[::2].copy()
+            self._plot[:len(half)] = half
+            self._held, self._stride = len(half), 2 * self._stride
+            if k % self._stride:
+                return
+        self._plot[self._held] = row
+        self._held += 1
+
+    def plot_rows(self) -> np.ndarray:
+        """The rows the figures are drawn from (every row up to ``plot_rows``; always the last)."""
+        rows = self._plot[:self._held]
+        if self._count and (self._count - 1) % self._stride:
+            rows = np.vstack([rows, np.asarray(self._last, dtype=float)])
+        return rows
 
     def close(self) -> None:
         """Flush and close the CSV (idempotent)."""
@@ -116,20 +159,16 @@ class RunRecorder:
 
     def summary(self, diverged: bool, reason: str, extra: dict | None = None) -> dict:
         """The run's figures of merit (see README, summary.json)."""
-        if not self._rows:
+        if self._last is None:
             base = {"final_image_error_px": None, "time_to_1px_s": None, "max_abs_height_error_m": None,
                     "final_yaw_rad": None, "final_position_ned_m": None, "sim_time_s": 0.0, "steps": 0}
         else:
-            last = self._rows[-1]
+            last = self._last
             col = {c: i for i, c in enumerate(COLUMNS)}
             final_err = last[col["image_error_px"]]
             ttp = None
             if final_err < 1.0:
-                if self._last_above_1px is None:
-                    ttp = self._rows[0][0]
-                else:
-                    i = next(i for i, r in enumerate(self._rows) if r[0] > self._last_above_1px)
-                    ttp = self._rows[i][0]
+                ttp = self._first_t if self._last_above_1px is None else self._first_after_above
             base = {
                 "final_image_error_px": None if math.isnan(final_err) else final_err,
                 "time_to_1px_s": ttp,
@@ -137,7 +176,7 @@ class RunRecorder:
                 "final_yaw_rad": last[col["psi"]],
                 "final_position_ned_m": [last[col["x"]], last[col["y"]], last[col["z"]]],
                 "sim_time_s": last[0],
-                "steps": len(self._rows) - 1,
+                "steps": self._count - 1,
             }
         base.update({"diverged": bool(diverged), "reason": reason})
         base.update(extra or {})
@@ -148,8 +187,8 @@ class RunRecorder:
         self.close()
         summary = self.summary(diverged, reason, extra)
         write_json(self.out_dir / "summary.json", summary)
-        if plots and self._rows:
-            write_figures(np.asarray(self._rows), COLUMNS, self.targets, self.out_dir)
+        if plots and self._count:
+            write_figures(self.plot_rows(), COLUMNS, self.targets, self.out_dir)
         return summary
 
 

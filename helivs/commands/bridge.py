@@ -29,7 +29,9 @@ def add_parser(sub) -> None:
     p.add_argument("--controller-ids", type=id_pair, default=(1, 191), metavar="SYS,COMP",
                    help="ids whose setpoints are accepted (default: 1,191)")
     p.add_argument("--setpoint-timeout", type=float, metavar="S",
-                   help="failsafe timeout (default: 1 s wall clock in lockstep, 0.1 s age in realtime)")
+                   help="failsafe timeout (default: 1 s wall clock in lockstep; in realtime a setpoint "
+                        "age of 3 x the measured schedule disturbance, at least 0.1 s, at most 0.5 s; "
+                        "docs/mavlink.md)")
     p.add_argument("--startup-timeout", type=float, default=60.0, metavar="S",
                    help="longest wait for the controller's first setpoint (default: %(default)s)")
     add_link_options(p, sysid=1, compid=dialect.load().MAV_COMP_ID_AUTOPILOT1)

@@ -33,10 +33,13 @@ def id_pair(text: str) -> tuple[int, int]:
 
 
 def add_link_options(p: argparse.ArgumentParser, sysid: int, compid: int) -> None:
-    """Add --sysid, --compid, --signing-key-file, --signing-key-env to ``p``."""
+    """Add --sysid, --compid, --signing-key-file, --signing-key-env, --allow-mavlink1 to ``p``."""
     p.add_argument("--sysid", type=int, default=sysid, help="our MAVLink system id (default: %(default)s)")
     p.add_argument("--compid", type=int, default=compid, help="our component id (default: %(default)s)")
     add_signing_options(p)
+    p.add_argument("--allow-mavlink1", action="store_true",
+                   help="also accept MAVLink 1 frames on an unsigned link (default: rejected, counted "
+                        "as mavlink1)")
 
 
 def add_signing_options(p: argparse.ArgumentParser) -> None:
@@ -53,4 +56,5 @@ def open_link(args: argparse.Namespace, tlog: Path | None) -> Link:
     key = load_key(args.signing_key_file, args.signing_key_env)
     if tlog is not None:
         tlog.unlink(missing_ok=True)
-    return Link(open_transport(args.connect), LinkConfig(args.sysid, args.compid, key, tlog=tlog))
+    return Link(open_transport(args.connect), LinkConfig(args.sysid, args.compid, key, tlog=tlog,
+                                                         allow_mavlink1=getattr(args, "allow_mavlink1", False)))

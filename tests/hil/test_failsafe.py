@@ -82,7 +82,8 @@ def assert_controlled_descent(r, path):
 
 def test_half_second_outage_fires_the_failsafe_within_its_timeout_and_recovers(tmp_path):
     r = run(tmp_path, impair=ImpairSpec.parse("outage@3:0.5"))
-    assert r["result"]["reason"] == "completed" and not r["result"]["diverged"]
+    # recovered: the reason says so (and the run is not diverged)
+    assert r["result"]["reason"].startswith("completed; recovered from") and not r["result"]["diverged"]
     ep = fault_episode(r, 3.0)
     assert_fired_within_timeout(ep, 3.0)
     assert ep["descent_t_s"] is None and 3.5 < ep["recovered_t_s"] < 3.7, ep     # back once the link is
@@ -137,7 +138,7 @@ def test_controller_restart_recovers(tmp_path):
     # K = 1 and a 4 s hover-hold: a new Python process needs ~0.3-1.5 s to start on a loaded machine
     r = run(tmp_path, duration=6.0, link="serial", speed=1.0, failsafe_hold_s=4.0,
             faults=(config.Fault("restart", 2.0, 0.5),))
-    assert r["result"]["reason"] == "completed" and not r["result"]["diverged"], r["result"]
+    assert r["result"]["reason"].startswith("completed") and not r["result"]["diverged"], r["result"]
     [killed], [started] = events(r, "controller_killed"), events(r, "controller_started")
     ep = fault_episode(r, killed["t_s"])
     assert_fired_within_timeout(ep, killed["t_s"])
@@ -152,7 +153,7 @@ def test_controller_restart_recovers(tmp_path):
 def test_feature_lost_from_view_is_passed_on_as_none_logged_and_not_chased(tmp_path):
     spec = ImpairSpec.parse("occlude@3:3")
     r = run(tmp_path / "hold", duration=7.0, impair=spec)
-    assert r["result"]["reason"] == "completed" and all(e["recovered_t_s"] for e in r["failsafe_episodes"])
+    assert r["result"]["reason"].startswith("completed") and all(e["recovered_t_s"] for e in r["failsafe_episodes"])
     [lost], [back] = events(r, "feature_lost"), events(r, "feature_regained")
     assert lost["t_s"] == pytest.approx(3.0, abs=0.01) and back["t_s"] == pytest.approx(6.0, abs=0.01)
     assert lost["source"] == back["source"] == "controller[0]"
@@ -172,7 +173,7 @@ def test_feature_lost_from_view_is_passed_on_as_none_logged_and_not_chased(tmp_p
 @pytest.mark.parametrize("link", ["udp", "serial"])
 def test_corrupted_bytes_are_rejected_by_crc_counted_and_never_applied(tmp_path, link):
     r = run(tmp_path, duration=4.0, link=link, impair=ImpairSpec.parse("corrupt=2%,seed=5"))
-    assert r["result"]["reason"] == "completed" and all(e["recovered_t_s"] for e in r["failsafe_episodes"])
+    assert r["result"]["reason"].startswith("completed") and all(e["recovered_t_s"] for e in r["failsafe_episodes"])
     m = r["messages"]
     hit_up, hit_down = m["corrupted_frames"]["up"], m["corrupted_frames"]["down"]
     assert hit_up > 20 and hit_down > 20

@@ -34,7 +34,7 @@ def delay_margin(scenario):
 def test_realtime_k1_over_the_serial_pty_at_921600_baud(scenario, tmp_path):
     cfg = config.HilConfig(link="serial", baud=921600, speed=1.0, delay_margin_s=None)
     r = rehearsal.run_hil(scenario, tmp_path, cfg)
-    assert r["result"]["reason"] == "completed" and not r["result"]["diverged"]
+    assert r["result"]["reason"].startswith("completed") and not r["result"]["diverged"]
     assert r["device"].startswith("/dev/pts/")            # the controller opened a real device path
     # converges: the image error over the last 3 s < 1/2 of that over the first 3 s
     c = r["convergence"]
@@ -110,4 +110,4 @@ def test_loop_delay_beyond_the_delay_margin_does_not_converge(scenario, delay_ma
     if expect == "diverges":                         # a growing oscillation (or the feature lost)
         assert np.nanmax(e) > 3 * e[0]
     else:
-        assert r["result"]["reason"] == "completed"
+        assert r["result"]["reason"].startswith("completed")

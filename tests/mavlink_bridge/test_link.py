@@ -72,7 +72,7 @@ def test_signing_accepts_signed_and_rejects_unsigned_wrong_key_and_replays():
     _, wrong, _ = endpoints(None, OTHER_KEY)
     raw.send(frames(wrong, codec.heartbeat("controller"))[0])
     assert rx.poll(0.0) == [] and rx.poll(0.0) == []
-    assert rx.rejections == {"bad_signature": 2, "unsigned": 1}
+    assert rx.rejections == {"replay": 1, "bad_signature": 1, "unsigned": 1}
 
 
 def test_forged_future_timestamp_does_not_lock_out_the_real_peer():

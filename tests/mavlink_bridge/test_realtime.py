@@ -49,9 +49,11 @@ def test_realtime_failsafe_fires_within_its_timeout(tmp_path):
     finally:
         peer.stop(0.0)
     fs = s["failsafe"]
-    held = fs["last_setpoint_t_s"]
-    assert 0.9 < held <= 1.002 and 0.1 < fs["t_fire_s"] - held <= 0.1 + 0.0021, fs   # first step past 0.1 s
-    assert "older than 0.1 s" in fs["cause"] and s["diverged"]
+    held, timeout = fs["last_setpoint_t_s"], fs["timeout_s"]
+    # the default timeout follows the measured schedule: 0.1 s on a quiet machine, at most 0.5 s
+    assert 0.1 <= timeout <= 0.5 and s["setpoint_timeout"]["rule"] == "adaptive"
+    assert 0.9 < held <= 1.002 and timeout < fs["t_fire_s"] - held <= timeout + 0.0021, fs   # first step past it
+    assert f"older than {timeout:.3g} s" in fs["cause"] and s["diverged"]
     assert s["sim_time_s"] == round(fs["t_fire_s"] + 1.0, 3)
 
 
