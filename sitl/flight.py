@@ -165,7 +165,7 @@ class SitlRun:
             self.pump(0.01)
             self.check_alive()
             self.camera_tick()
-            if self.vehicle_time() - t0 > vehicle_timeout_s or time.monotonic() - w0 > wall:
+            if (self.vehicle_time() - t0 > vehicle_timeout_s or time.monotonic() - w0 > wall) and not cond():
                 said = self.router.prearm_texts() if prearm and self.router else []
                 detail = ("; the autopilot's pre-arm checks said: " + " | ".join(said)) if said else self._texts()
                 raise SitlError(f"{what} (waited {self.vehicle_time() - t0:.1f} s of vehicle time, "
