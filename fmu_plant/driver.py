@@ -13,14 +13,10 @@ Every non-OK status raises :class:`FMUError` carrying the messages the FMU logge
 
 from __future__ import annotations
 
-import atexit
 import ctypes
 import math
 import os
-import shutil
 import struct
-import tempfile
-import threading
 from collections.abc import Iterable, Mapping, Sequence
 from ctypes import POINTER, byref, c_bool, c_double, c_int, c_size_t, c_uint, c_void_p
 from pathlib import Path
@@ -29,119 +25,13 @@ from typing import Literal
 
 import numpy as np
 
+from .fmi_api import API, FMUError, extract_fmu
 from .variables import INPUT_NAMES, OUTPUT_NAMES, PARAMETER_DEFAULTS, STATE_NAMES
 
 __all__ = ["Plant", "PlantState", "FMUError"]
 
-_STATUS = {0: "OK", 1: "Warning", 2: "Discard", 3: "Error", 4: "Fatal", 5: "Pending"}
-
-# the FMI function behind each operation of the driver, per FMI version (FMUError.function);
-# FMI 3.0 has no fmi3SetupExperiment (the start time is an argument of fmi3EnterInitializationMode)
-_API: dict[int, dict[str, str]] = {
-    2: {
-        "SetupExperiment": "fmi2SetupExperiment",
-        "EnterInitializationMode": "fmi2EnterInitializationMode",
-        "ExitInitializationMode": "fmi2ExitInitializationMode",
-        "SetReal": "fmi2SetReal",
-        "GetReal": "fmi2GetReal",
-        "GetBoolean": "fmi2GetBoolean",
-        "DoStep": "fmi2DoStep",
-        "SetTime": "fmi2SetTime",
-        "SetContinuousStates": "fmi2SetContinuousStates",
-        "GetContinuousStates": "fmi2GetContinuousStates",
-        "GetDerivatives": "fmi2GetDerivatives",
-        "GetEventIndicators": "fmi2GetEventIndicators",
-        "CompletedIntegratorStep": "fmi2CompletedIntegratorStep",
-        "EnterEventMode": "fmi2EnterEventMode",
-        "NewDiscreteStates": "fmi2NewDiscreteStates",
-        "EnterContinuousTimeMode": "fmi2EnterContinuousTimeMode",
-        "GetFMUstate": "fmi2GetFMUstate",
-        "SetFMUstate": "fmi2SetFMUstate",
-        "FreeFMUstate": "fmi2FreeFMUstate",
-        "SerializeFMUstate": "fmi2SerializeFMUstate",
-        "DeSerializeFMUstate": "fmi2DeSerializeFMUstate",
-        "GetDirectionalDerivative": "fmi2GetDirectionalDerivative",
-        "Reset": "fmi2Reset",
-        "FreeInstance": "fmi2FreeInstance",
-    },
-    3: {
-        "EnterInitializationMode": "fmi3EnterInitializationMode",
-        "ExitInitializationMode": "fmi3ExitInitializationMode",
-        "SetReal": "fmi3SetFloat64",
-        "GetReal": "fmi3GetFloat64",
-        "GetBoolean": "fmi3GetBoolean",
-        "DoStep": "fmi3DoStep",
-        "SetTime": "fmi3SetTime",
-        "SetContinuousStates": "fmi3SetContinuousStates",
-        "GetContinuousStates": "fmi3GetContinuousStates",
-        "GetDerivatives": "fmi3GetContinuousStateDerivatives",
-        "GetEventIndicators": "fmi3GetEventIndicators",
-        "CompletedIntegratorStep": "fmi3CompletedIntegratorStep",
-        "EnterEventMode": "fmi3EnterEventMode",
-        "NewDiscreteStates": "fmi3UpdateDiscreteStates",
-        "EnterContinuousTimeMode": "fmi3EnterContinuousTimeMode",
-        "GetFMUstate": "fmi3GetFMUState",
-        "SetFMUstate": "fmi3SetFMUState",
-        "FreeFMUstate": "fmi3FreeFMUState",
-        "SerializeFMUstate": "fmi3SerializeFMUState",
-        "DeSerializeFMUstate": "fmi3DeserializeFMUState",
-        "GetDirectionalDerivative": "fmi3GetDirectionalDerivative",
-        "Reset": "fmi3Reset",
-        "FreeInstance": "fmi3FreeInstance",
-    },
-}
 _STATE_HEADER = struct.Struct("<4sd")  # magic, driver time; then the FMU's own serialized state
 _STATE_MAGIC = b"HVP1"
-
-
-class FMUError(Exception):
-    """An FMI call returned a status other than OK/Warning (or the driver was misused).
-
-    ``function`` is the FMI function, ``status`` its status code, ``messages`` the log messages
-    the FMU emitted during the call (the first of them is part of ``str(err)``).
-    """
-
-    def __init__(self, function: str, status: int | None, messages: Sequence[str] = ()):
-        self.function = function
-        self.status = status
-        self.messages = list(messages)
-        prefix = function[:4] if function.startswith(("fmi2", "fmi3")) else "fmi2"
-        st = prefix + _STATUS[status] if status in _STATUS else str(status) if status is not None else "error"
-        text = "; ".join(self.messages) if self.messages else "(the FMU logged no message)"
-        super().__init__(f"{function} -> {st}: {text}")
-
-
-# ---------------------------------------------------------------------------------------------
-# extraction cache: one extracted copy per FMU file version and process (several Plants share
-# the same shared library, which is what "no global state in the C code" must make safe)
-
-_extract_lock = threading.Lock()
-_extracted: dict[tuple[str, int, int], str] = {}
-
-
-def _cleanup_extracted() -> None:
-    for d in _extracted.values():
-        shutil.rmtree(d, ignore_errors=True)
-    _extracted.clear()
-
-
-atexit.register(_cleanup_extracted)
-
-
-def _extract(fmu_path: Path) -> str:
-    from fmpy import extract
-
-    st = fmu_path.stat()
-    key = (str(fmu_path), st.st_mtime_ns, st.st_size)
-    with _extract_lock:
-        d = _extracted.get(key)
-        if d is None or not os.path.isdir(d):
-            d = extract(str(fmu_path), tempfile.mkdtemp(prefix="helicopter_fmu_"))
-            _extracted[key] = d
-        return d
-
-
-# ---------------------------------------------------------------------------------------------
 
 
 class PlantState:
@@ -213,13 +103,13 @@ class Plant:
         md = self.model_description
         #: 2 or 3, from the modelDescription's fmiVersion
         self.fmi_version: int = 3 if str(md.fmiVersion).startswith("3") else 2
-        self._api = _API[self.fmi_version]
+        self._api = API[self.fmi_version]
         self._vars = {v.name: v for v in md.modelVariables}
         self.vr: dict[str, int] = {v.name: v.valueReference for v in md.modelVariables}
         missing = [n for n in (*INPUT_NAMES, *OUTPUT_NAMES) if n not in self.vr]
         if missing:
             raise FMUError("Plant", None, [f"the FMU lacks variables {missing}"])
-        unzipdir = _extract(self.fmu_path)
+        unzipdir = extract_fmu(self.fmu_path)
 
         # logger: keep the messages of the current call
         def _keep(message: bytes | None, unescape: bool) -> None:
