@@ -3,7 +3,7 @@
     python benchmarks/bench_controller.py [--variants paper,robust] [--duration 60] [--json]
 
 Each variant flies the paper scenario (Sec. IV, 2 ms control period, ZOH) around the plant FMU
-(fmu_plant.Plant, built on first use into build/); only ``controller.step`` is timed
+(fmu_plant.Plant, built on first use into the FMU cache); only ``controller.step`` is timed
 (time.perf_counter = wall clock, and time.thread_time = CPU time of this thread, which excludes
 preemption by other processes on a shared machine), and the loop's real-time factor too.
 Target (issue 3): p99 < 200 us on the 2-core machine (10 % of the period).
