@@ -41,7 +41,6 @@ import itertools
 import json
 import math
 import re
-import tomllib
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,12 +51,12 @@ from run_core.scenario import (
     ScenarioError,
     build_scenario,
     camera_from_params,
+    read_document,
     resolve_path,
 )
+from run_core.schema import StrictValidator, problems_text, scenario_problems, schema_problems
 
 DIST_KINDS = ("uniform", "normal", "loguniform", "randint", "choice", "grid")
-_TOP_KEYS = {"name", "description", "scenario", "seed", "runs", "converged_px", "transport",
-             "keep_runs", "retries", "base", "variant", "params"}
 TRANSPORTS = ("direct", "memory", "udp", "serial")
 #: Scenario sections a field may address (run_core.scenario) plus the campaign's virtual "camera".
 SCENARIO_SECTIONS = {"run", "plant", "targets", "controller", "estimator", "robust", "estimate"}
@@ -138,6 +137,17 @@ class Distribution:
         if "report" in args and not isinstance(args["report"], bool):
             raise CampaignError(f"[params] {name!r}: 'report' must be true or false")
         return Distribution(name, kind, args)
+
+    def extremes(self) -> list:
+        """The values at the ends of this distribution (what :meth:`CampaignSpec.validate` checks)."""
+        a, k = self.args, self.kind
+        if k in ("choice", "grid"):
+            return list(a["values"])
+        if k == "randint":
+            return [int(a["low"]), int(a["high"]) - 1]
+        if k == "normal":
+            return [a["mean"]] + [a[b] for b in ("low", "high") if b in a]
+        return [a["low"], a["high"]]
 
     @property
     def is_grid(self) -> bool:
@@ -295,13 +305,25 @@ class CampaignSpec:
         return hashlib.sha256(json.dumps(self.canonical(), sort_keys=True, default=str).encode()).hexdigest()
 
     def validate(self) -> None:
-        """Build the scenario of the first run of every variant (fails fast on bad fields)."""
+        """Check the campaign's scenarios before any run: the first run of every variant is
+        built, and the scenario schema (run_core.schema) is checked on the documents at the ends
+        of every distribution (low and high of uniform, loguniform, randint; every value of
+        choice and grid; the mean and the clip bounds of normal), so a sampled value outside a
+        field's range is refused up front. One CampaignError lists every problem."""
+        problems: list[str] = []
         for v in self.variants:
             t = self.task(v, 0)
             try:
                 build_scenario(copy.deepcopy(t.doc), source=self.source)
             except (ScenarioError, ValueError, KeyError, TypeError) as exc:
-                raise CampaignError(f"variant {v.name!r}, run 0: the scenario does not build: {exc}") from exc
+                problems.append(f"variant {v.name!r}, run 0: the scenario does not build: {exc}")
+            for d in self.params:
+                for value in d.extremes():
+                    doc = self.scenario_document(v, {**t.values, d.field: value})
+                    for p in scenario_problems(doc):
+                        problems.append(f"variant {v.name!r}, [params] {d.field!r} = {value!r}: {p}")
+        if problems:
+            raise CampaignError(problems_text(list(dict.fromkeys(problems)), self.source))
 
 
 def _flatten(table: dict, where: str) -> dict:
@@ -366,74 +388,93 @@ def apply_fields(doc: dict, fields: dict) -> dict:
     return doc
 
 
+_FIELD_TABLE = {"type": "object", "description": "'section.key' = value, or [section] tables"}
+CAMPAIGN_SCHEMA: dict = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "helivs campaign",
+    "type": "object",
+    "additionalProperties": False,
+    "properties": {
+        "name": {"type": "string", "minLength": 1},
+        "description": {"type": "string"},
+        "scenario": {"type": "string", "minLength": 1},
+        "seed": {"type": "integer", "minimum": 0},
+        "runs": {"type": "integer", "minimum": 1, "maximum": 1_000_000},
+        "converged_px": {"type": "number", "exclusiveMinimum": 0},
+        "transport": {"enum": list(TRANSPORTS)},
+        "keep_runs": {"type": "boolean"},
+        "retries": {"type": "integer", "minimum": 0, "maximum": 100},
+        "base": _FIELD_TABLE,
+        "variant": {"type": "array", "minItems": 1, "items": {"type": "object"}},
+        "params": _FIELD_TABLE,
+    },
+}
+_VALIDATOR = StrictValidator(CAMPAIGN_SCHEMA)
+
+
 def load_campaign(path: str | Path, runs: int | None = None, duration_s: float | None = None,
                   seed: int | None = None) -> CampaignSpec:
     """Parse a campaign file; ``runs`` / ``duration_s`` / ``seed`` override the file's."""
     p = Path(path)
     try:
-        doc = tomllib.loads(p.read_text())
-    except FileNotFoundError as exc:
-        raise CampaignError(f"no campaign file {p}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise CampaignError(f"{p}: {exc}") from exc
+        doc = read_document(p)
+    except ScenarioError as exc:
+        raise CampaignError(str(exc).replace("not a scenario file", "not a campaign file")) from None
     return build_campaign(doc, base_dir=p.parent, source=str(p), runs=runs, duration_s=duration_s, seed=seed)
 
 
 def build_campaign(doc: dict, base_dir: str | Path = ".", source: str = "", runs: int | None = None,
                    duration_s: float | None = None, seed: int | None = None) -> CampaignSpec:
-    """Build a :class:`CampaignSpec` from a parsed campaign document."""
+    """Build a :class:`CampaignSpec` from a parsed campaign document (checked against
+    :data:`CAMPAIGN_SCHEMA` and the distribution rules: one CampaignError lists every problem)."""
+    doc = dict(doc)
+    if seed is not None:
+        doc["seed"] = seed
+    if runs is not None:
+        doc["runs"] = runs
+    problems = schema_problems(doc, _VALIDATOR)
+    if problems:
+        raise CampaignError(problems_text(problems, source))
 
-    unknown = set(doc) - _TOP_KEYS
-    if unknown:
-        raise CampaignError(f"unknown top-level key(s) {sorted(unknown)}; known: {sorted(_TOP_KEYS)}")
+    def collect(fn, *a):
+        try:
+            return fn(*a)
+        except CampaignError as exc:
+            problems.append(str(exc))
+            return None
+
     scen = doc.get("scenario", "paper")
-    if not isinstance(scen, str):
-        raise CampaignError("'scenario' must be a scenario name or a path")
     cand = Path(base_dir) / scen
+    scenario_doc = None
     try:
-        spath = cand if cand.suffix == ".toml" and cand.exists() else resolve_path(scen)
+        spath = cand if cand.suffix == ".toml" and cand.is_file() else resolve_path(scen)
+        scenario_doc = read_document(spath)
     except ScenarioError as exc:
-        raise CampaignError(str(exc)) from exc
-    try:
-        scenario_doc = tomllib.loads(spath.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise CampaignError(f"{spath}: {exc}") from exc
-
-    seed = doc.get("seed", 0) if seed is None else seed
-    nruns = doc.get("runs", 10) if runs is None else runs
-    for k, v in (("seed", seed), ("runs", nruns)):
-        if not isinstance(v, int) or isinstance(v, bool) or v < (1 if k == "runs" else 0):
-            raise CampaignError(f"'{k}' must be an integer >= {1 if k == 'runs' else 0}, got {v!r}")
-    base = _flatten(doc.get("base", {}), "[base]")
+        problems.append(f"scenario: {exc}")
+        spath = Path(scen)
+    base = collect(_flatten, doc.get("base", {}), "[base]") or {}
     if duration_s is not None:
         base["run.duration_s"] = float(duration_s)
-
-    vdocs = doc.get("variant", [{"name": "default"}])
-    if not isinstance(vdocs, list) or not vdocs:
-        raise CampaignError("[[variant]] must be an array of tables, each with a 'name'")
     variants = []
-    for i, v in enumerate(vdocs):
+    for i, v in enumerate(doc.get("variant", [{"name": "default"}])):
         v = dict(v)
         name = v.pop("name", None)
         if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9_.+-]+", name):
-            raise CampaignError(f"[[variant]] #{i + 1}: needs a 'name' of letters, digits, _ . + -")
-        variants.append(Variant(name, _flatten(v, f"[[variant]] {name!r}")))
+            problems.append(f"variant[{i}].name: needs a name of letters, digits, _ . + -, got {name!r}")
+            continue
+        fields = collect(_flatten, v, f"[[variant]] {name!r}")
+        variants.append(Variant(name, fields or {}))
     names = [v.name for v in variants]
     if len(set(names)) != len(names):
-        raise CampaignError(f"[[variant]] names must be unique, got {names}")
-
-    params = [Distribution.from_toml(k, v) for k, v in _flatten(doc.get("params", {}), "[params]").items()]
-    conv = float(doc.get("converged_px", 1.0))
-    transport = doc.get("transport", "direct")
-    if transport not in TRANSPORTS:
-        raise CampaignError(f"'transport' must be one of {TRANSPORTS}, got {transport!r}")
-    retries = doc.get("retries", 2)
-    if not isinstance(retries, int) or retries < 0:
-        raise CampaignError("'retries' must be an integer >= 0")
-    if not conv > 0:
-        raise CampaignError("'converged_px' must be > 0")
+        problems.append(f"variant: names must be unique, got {names}")
+    flat = collect(_flatten, doc.get("params", {}), "[params]") or {}
+    params = [d for d in (collect(Distribution.from_toml, k, v) for k, v in flat.items()) if d is not None]
+    if problems:
+        raise CampaignError(problems_text(problems, source))
     return CampaignSpec(name=str(doc.get("name", Path(source).stem or "campaign")),
                         description=str(doc.get("description", "")), scenario=str(spath),
-                        scenario_doc=scenario_doc, seed=seed, runs=nruns, base=base, variants=variants,
-                        params=params, converged_px=conv, transport=transport,
-                        keep_runs=bool(doc.get("keep_runs", False)), retries=retries, source=source)
+                        scenario_doc=scenario_doc, seed=doc.get("seed", 0), runs=doc.get("runs", 10),
+                        base=base, variants=variants, params=params,
+                        converged_px=float(doc.get("converged_px", 1.0)),
+                        transport=doc.get("transport", "direct"), keep_runs=bool(doc.get("keep_runs", False)),
+                        retries=doc.get("retries", 2), source=source)

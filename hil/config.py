@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 from dataclasses import dataclass, field
 
@@ -111,6 +112,53 @@ class HilConfig:
     grace_s: float = 5.0
     slip_after_s: float | None = 0.02
     fmu_path: str | None = None
+
+    def problems(self, duration_s: float | None = None) -> list[str]:
+        """Every option out of its range, one ``"--option: ..."`` line each (empty: all fine).
+
+        ``duration_s`` (the scenario's) also bounds the fault times.
+        """
+        out = []
+
+        def finite(x) -> bool:
+            return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+        if self.link not in ("udp", "serial"):
+            out.append(f"--link {self.link!r}: udp or serial")
+        if self.controller_mode not in ("torque", "rate"):
+            out.append(f"--controller-mode {self.controller_mode!r}: torque or rate")
+        if not (finite(self.speed) and 0.01 <= self.speed <= 100):
+            out.append(f"--speed {self.speed}: must be between 0.01 and 100")
+        if self.link == "serial" and not (isinstance(self.baud, int) and 300 <= self.baud <= 20_000_000):
+            out.append(f"--baud {self.baud}: must be an integer from 300 to 20000000")
+        for opt, value, low, strict in (("--setpoint-timeout", self.setpoint_timeout_s, 0.0, True),
+                                        ("--failsafe-hold", self.failsafe_hold_s, 0.0, False),
+                                        ("--failsafe-duration", self.failsafe_duration_s, 0.0, True),
+                                        ("--resume-blend", self.resume_blend_s, 0.0, False),
+                                        ("--silence-timeout", self.silence_timeout_s, 0.0, True)):
+            if not (finite(value) and (value > low if strict else value >= low)):
+                out.append(f"{opt} {value}: must be a finite number {'>' if strict else '>='} {low:g}")
+        for opt, value in (("--max-gap", self.max_gap_s), ("--slip-after", self.slip_after_s)):
+            if value not in (None, "timeout") and not (finite(value) and value >= 0):
+                out.append(f"{opt} {value}: must be a finite number >= 0")
+        if self.delay_margin_s not in (None, "auto") and not (finite(self.delay_margin_s)
+                                                             and self.delay_margin_s > 0):
+            out.append(f"--delay-margin {self.delay_margin_s}: must be > 0, auto or none")
+        for f in self.faults:
+            if not (finite(f.t_s) and f.t_s >= 0):
+                out.append(f"--fault {f.kind}@{f.t_s}: the time must be >= 0")
+            elif duration_s is not None and f.t_s >= duration_s:
+                out.append(f"--fault {f.kind}@{f.t_s:g}: after the end of the run ({duration_s:g} s)")
+            if f.restart_after_s is not None and not (finite(f.restart_after_s) and f.restart_after_s > 0):
+                out.append(f"--fault {f.kind}@{f.t_s:g}:{f.restart_after_s}: the delay must be > 0")
+        return out
+
+    def check(self, duration_s: float | None = None) -> None:
+        """Raise one HilError listing every problem of :meth:`problems`."""
+        problems = self.problems(duration_s)
+        if problems:
+            raise HilError(problems[0] if len(problems) == 1
+                           else f"{len(problems)} problems: " + "; ".join(problems))
 
 
 # --- link budget -----------------------------------------------------------------------------

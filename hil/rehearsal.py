@@ -26,7 +26,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import math
 import os
 import signal
 import termios
@@ -156,12 +155,7 @@ def run_hil(scenario, out_dir: str | Path, cfg: HilConfig | None = None, progres
     """
 
     cfg = cfg or HilConfig()
-    if cfg.link not in ("udp", "serial"):
-        raise HilError(f"--link {cfg.link!r}: udp or serial")
-    if not (cfg.speed > 0 and math.isfinite(cfg.speed)):
-        raise HilError(f"--speed {cfg.speed}: must be > 0")
-    if cfg.link == "serial" and not cfg.baud > 0:
-        raise HilError(f"--baud {cfg.baud}: must be > 0")
+    cfg.check(scenario.duration_s)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     for stale in list(out.glob("controller_stats*.json")) + list(out.glob("controller*.tlog")) + [out / "link.tlog"]:

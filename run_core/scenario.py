@@ -12,8 +12,6 @@ is relative to the very camera the FMU renders.
 """
 from __future__ import annotations
 
-import dataclasses
-import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,9 +29,9 @@ from controller import (
 from controller.scenario_camera import Camera, initial_theta
 from fmu_plant import PARAMETER_DEFAULTS
 from run_core import results
+from run_core.schema import problems_text, scenario_problems
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
-_SECTIONS = {"name", "description", "run", "plant", "targets", "controller", "estimator", "robust", "estimate"}
 _MATRIX_GAINS = {"K1", "K2", "K5", "K1_rate", "K2_rate"}
 
 
@@ -66,15 +64,30 @@ class Scenario:
     pixel_noise_seed: int = 0
 
 
+def scenario_names() -> list[str]:
+    """The shipped scenarios' names (``scenarios/*.toml``)."""
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+
+
 def resolve_path(spec: str | Path) -> Path:
-    """A TOML path, or a scenario name looked up in ``scenarios/`` (``paper`` -> paper.toml)."""
+    """A scenario file path, or a shipped scenario's name (``paper`` -> scenarios/paper.toml).
+
+    A bare name (no ``.toml``, no folder) is looked up among the shipped scenarios first; anything
+    else must be an existing regular file. Raises ScenarioError naming what is wrong.
+    """
     p = Path(spec)
-    if p.suffix == ".toml" and p.exists():
-        return p
+    bare = p.suffix != ".toml" and p.name == str(spec)
     candidate = SCENARIO_DIR / f"{spec}.toml"
-    if candidate.exists():
+    if bare and candidate.is_file():
         return candidate
-    raise ScenarioError(f"no scenario file {spec!r} (nor {candidate})")
+    if p.is_file():
+        return p
+    if p.is_dir():
+        raise ScenarioError(f"{spec}: is a directory, not a scenario file")
+    if p.exists():
+        raise ScenarioError(f"{spec}: not a regular file")
+    raise ScenarioError(f"no scenario file {str(spec)!r}: give a path to a .toml file or one of "
+                        f"{', '.join(scenario_names())}")
 
 
 def camera_from_params(params: dict[str, float] | None = None) -> Camera:
@@ -88,44 +101,38 @@ def camera_from_params(params: dict[str, float] | None = None) -> Camera:
                   feature=np.array([p["feat_x"], p["feat_y"], p["feat_z"]]))
 
 
-def _options(cls, values: dict, section: str):
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(values) - names
-    if unknown:
-        raise ScenarioError(f"[{section}]: unknown field(s) {sorted(unknown)}; known: {sorted(names)}")
-    return cls(**values)
-
-
 def _gains(values: dict) -> Gains:
     kw = {}
     for k, v in values.items():
         kw[k] = np.diag(np.broadcast_to(np.asarray(v, float), (2,))) if k in _MATRIX_GAINS else float(v)
-    return _options(Gains, kw, "controller")
+    return Gains(**kw)
+
+
+def check_document(doc, source: str = "") -> None:
+    """Raise ScenarioError listing every problem of a parsed scenario document (run_core.schema:
+    every section, key, type, enum value and range), or return when there is none."""
+    problems = scenario_problems(doc)
+    if problems:
+        raise ScenarioError(problems_text(problems, source))
 
 
 def build_scenario(doc: dict, source: str = "") -> Scenario:
-    """Build a :class:`Scenario` from a parsed TOML document (see the module docstring)."""
+    """Build a :class:`Scenario` from a parsed TOML document (see the module docstring).
 
-    unknown = set(doc) - _SECTIONS
-    if unknown:
-        raise ScenarioError(f"unknown top-level key(s) {sorted(unknown)}")
+    The document is checked first (:func:`check_document`): one ScenarioError lists every problem.
+    """
+    check_document(doc, source)
     run = dict(doc.get("run", {}))
     plant = dict(PARAMETER_DEFAULTS)
-    bad = set(doc.get("plant", {})) - set(plant)
-    if bad:
-        raise ScenarioError(f"[plant]: not FMU parameters: {sorted(bad)}")
     plant.update({k: float(v) for k, v in doc.get("plant", {}).items()})
     tg = doc.get("targets", {})
     targets = Targets(z_bar=float(tg.get("z_bar", plant["z0"])), psi_bar=float(tg.get("psi_bar", 0.0)),
                       y_d=np.asarray(tg.get("y_d", (plant["u0"], plant["v0"])), float))
-    if not (np.isfinite(targets.y_d).all() and targets.y_d.shape == (2,)
-            and math.isfinite(targets.z_bar) and math.isfinite(targets.psi_bar)):
-        raise ScenarioError(f"[targets]: need finite z_bar, psi_bar and a 2-vector y_d, got {tg}")
     ctl = dict(doc.get("controller", {}))
     variant = ctl.pop("variant", "paper")
     mode = ctl.pop("mode", "torque")
-    estimator = _options(EstimatorOptions, doc.get("estimator", {}), "estimator")
-    robust = _options(RobustOptions, doc.get("robust", {}), "robust")
+    estimator = EstimatorOptions(**doc.get("estimator", {}))
+    robust = RobustOptions(**doc.get("robust", {}))
     vehicle = VehicleModel(m=plant["m"], g=plant["g"], I=np.diag([plant["Ixx"], plant["Iyy"], plant["Izz"]]),
                            l1=plant["l1"], l2=plant["l2"], l3=plant["l3"], c1=plant["c1"], c2=plant["c2"])
     camera = camera_from_params(plant)
@@ -140,18 +147,32 @@ def build_scenario(doc: dict, source: str = "") -> Scenario:
     duration = float(run.get("duration_s", 60.0))
     delay = float(run.get("input_delay_s", 0.0))
     noise = float(run.get("pixel_noise_px", 0.0))
-    if not all(math.isfinite(v) for v in (period, duration, delay, noise)) or not (
-            period > 0 and duration >= 0 and delay >= 0 and noise >= 0):
-        raise ScenarioError(f"[run]: need period_s > 0 and duration_s, input_delay_s, pixel_noise_px >= 0, "
-                            f"got {period}, {duration}, {delay}, {noise}")
-    unknown = set(run) - {"period_s", "duration_s", "input_delay_s", "pixel_noise_px", "pixel_noise_seed"}
-    if unknown:
-        raise ScenarioError(f"[run]: unknown field(s) {sorted(unknown)}")
     return Scenario(name=str(doc.get("name", "scenario")), plant_params=plant, controller_cfg=cfg,
                     targets=targets,
                     period_s=period, duration_s=duration, camera=camera, source=source,
                     input_delay_s=delay, pixel_noise_px=noise,
                     pixel_noise_seed=int(run.get("pixel_noise_seed", 0)))
+
+
+def read_document(path: str | Path) -> dict:
+    """Parse a TOML file (UTF-8); every way it can fail (missing, a directory, unreadable, not
+    UTF-8, not TOML) is a ScenarioError naming the file."""
+    path = Path(path)
+    try:
+        text = path.read_bytes().decode("utf-8")
+        return tomllib.loads(text)
+    except FileNotFoundError:
+        raise ScenarioError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise ScenarioError(f"{path}: is a directory, not a scenario file") from None
+    except PermissionError:
+        raise ScenarioError(f"{path}: not readable (permission denied)") from None
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{path}: not UTF-8 text (byte {exc.start}); TOML files are UTF-8") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
 
 
 def load_scenario(spec: str | Path | None = None, duration_s: float | None = None,
@@ -167,15 +188,14 @@ def load_scenario(spec: str | Path | None = None, duration_s: float | None = Non
         Section -> {key: value} merged over the file (e.g. ``{"estimate": {"seed": 3}}``).
     """
     path = resolve_path(spec or "paper")
-    try:
-        doc = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{path}: {exc}") from exc
+    doc = read_document(path)
     for section, values in (overrides or {}).items():
-        if isinstance(values, dict):
+        if isinstance(values, dict) and isinstance(doc.get(section, {}), dict):
             doc.setdefault(section, {}).update(values)
         else:
             doc[section] = values
     if duration_s is not None:
-        doc.setdefault("run", {})["duration_s"] = duration_s
+        run = doc.setdefault("run", {})
+        if isinstance(run, dict):
+            run["duration_s"] = duration_s
     return build_scenario(doc, source=str(path))

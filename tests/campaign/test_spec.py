@@ -91,9 +91,9 @@ def test_bad_campaigns_are_refused(params, msg):
 
 def test_unknown_scenario_field_fails_fast():
     spec = build_campaign(_doc(params={"plant.not_a_param": {"dist": "uniform", "low": 0, "high": 1}}))
-    with pytest.raises(CampaignError, match="not FMU parameters"):
+    with pytest.raises(CampaignError, match="plant.not_a_param: unknown key: not an FMU parameter"):
         spec.validate()
-    with pytest.raises(CampaignError, match="unknown top-level"):
+    with pytest.raises(CampaignError, match=r"sead: unknown key \(did you mean seed\?\)"):
         build_campaign(_doc(sead=1))
 
 

@@ -72,10 +72,10 @@ def test_paper_scenario_loads_with_the_paper_values():
 
 
 @pytest.mark.parametrize("doc, words", [
-    ({"plant": {"mass": 1.0}}, "not FMU parameters"),
-    ({"controller": {"K9": 1.0}}, "unknown field"),
-    ({"run": {"period_s": 0.0}}, "period_s > 0"),
-    ({"bogus": {}}, "unknown top-level"),
+    ({"plant": {"mass": 1.0}}, "plant.mass: unknown key: not an FMU parameter"),
+    ({"controller": {"K9": 1.0}}, "controller.K9: unknown key"),
+    ({"run": {"period_s": 0.0}}, r"run.period_s: must be a finite number >= 1e-05"),
+    ({"bogus": {}}, "bogus: unknown key"),
 ])
 def test_bad_scenarios_are_named(doc, words):
     with pytest.raises(ScenarioError, match=words):
