@@ -20,9 +20,11 @@ import logging
 import math
 import os
 import shutil
+import signal
 import socket
 import sys
 import tempfile
+import threading
 import time
 import traceback
 from collections.abc import Callable, Iterable, Iterator
@@ -164,6 +166,10 @@ def serial_results(tasks: list[RunTask], fmu_path: str, fn: TaskFn = run_one) ->
         yield t, rec
 
 
+class MissingExtra(RuntimeError):
+    """An optional dependency (the ``campaign`` extra: dask[distributed]) is not installed."""
+
+
 def dask_results(tasks: list[RunTask], fmu_bytes: bytes, workers: int | None = None,
                  scheduler: str | None = None, retries: int = 2, fn: TaskFn = run_one,
                  info: Callable[[str], None] | None = None) -> Iterator[tuple[RunTask, dict]]:
@@ -179,8 +185,12 @@ def dask_results(tasks: list[RunTask], fmu_bytes: bytes, workers: int | None = N
     a dying worker takes down only the run it was running; on a LocalCluster every death is
     reported at once (``allowed-failures`` 0): the retry policy is this one, on any scheduler.
     """
-    import dask
-    from distributed import Client, LocalCluster, as_completed
+    try:
+        import dask
+        from distributed import Client, LocalCluster, as_completed
+    except ImportError as exc:
+        raise MissingExtra(f"campaigns on Dask need dask[distributed] ({exc}): install the extra, "
+                           f"pip install 'helivs[campaign]', or run serially with --workers 0") from None
 
     if not tasks:
         return
@@ -191,10 +201,20 @@ def dask_results(tasks: list[RunTask], fmu_bytes: bytes, workers: int | None = N
             client = stack.enter_context(Client(scheduler, timeout="30s"))
         else:
             n = workers or os.cpu_count() or 1
-            cluster = stack.enter_context(LocalCluster(
-                n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                dashboard_address="127.0.0.1:0", scheduler_kwargs={"dashboard": False},
-                silence_logs=logging.ERROR, memory_limit=0))
+            # The worker processes are spawned with SIGINT ignored (an ignored signal stays ignored
+            # across exec, and Python then installs no KeyboardInterrupt handler): Ctrl-C in a
+            # terminal reaches the whole process group, and only this process should act on it
+            # (it closes the cluster); otherwise every worker prints its own traceback.
+            main = threading.current_thread() is threading.main_thread()
+            old = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+            try:
+                cluster = stack.enter_context(LocalCluster(
+                    n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                    dashboard_address="127.0.0.1:0", scheduler_kwargs={"dashboard": False},
+                    silence_logs=logging.ERROR, memory_limit=0))
+            finally:
+                if old is not None:
+                    signal.signal(signal.SIGINT, old)
             client = stack.enter_context(Client(cluster))
         client.register_plugin(ShipFMU(fmu_bytes), name=_PLUGIN_NAME)
         if info:

@@ -164,8 +164,8 @@ def run_hil(scenario, out_dir: str | Path, cfg: HilConfig | None = None, progres
     warnings = []
     if bud["verdict"]:
         if not bud["fits"] and not cfg.allow_overload:
-            raise HilError(f"refusing to start: {bud['verdict']}\n{bud['table']}\n"
-                           f"(--allow-overload starts anyway: the queue, the latency and then the "
+            raise HilError(f"refusing to start: {bud['verdict']} (see the link budget table; "
+                           f"--allow-overload starts anyway: the queue, the latency and then the "
                            f"failsafe will show what happens)")
         warnings.append(bud["verdict"])
         log.warning("%s", bud["verdict"])
@@ -194,6 +194,7 @@ def run_hil(scenario, out_dir: str | Path, cfg: HilConfig | None = None, progres
     faults = _FaultThread(cfg.faults, peers, cfg.speed, hil_events, origin=lambda: holder["node"].loop_start)
     peer_results: list[dict] = []
     wall0 = time.perf_counter()
+    interrupted: KeyboardInterrupt | None = None
     try:
         with Link(imp, LinkConfig(*VEHICLE_IDS, cfg.signing_key, tlog=out / "link.tlog")) as link:
             peers.start()
@@ -219,7 +220,11 @@ def run_hil(scenario, out_dir: str | Path, cfg: HilConfig | None = None, progres
                 return {"transport": f"hil-{cfg.link}", "controller_exit_code": last.get("controller_exit_code"),
                         "controller_message": last.get("controller_message")}
             node.extra_at_end = at_end
-            summary = node.run(scenario, out, progress=progress, fmu_path=cfg.fmu_path)
+            try:
+                summary = node.run(scenario, out, progress=progress, fmu_path=cfg.fmu_path)
+            except KeyboardInterrupt as exc:   # SIGINT/SIGTERM: the node wrote summary.json; report too
+                interrupted = exc
+                summary = json.loads((out / "summary.json").read_text())
     finally:
         faults.stop.set()
         if not peer_results:
@@ -234,6 +239,8 @@ def run_hil(scenario, out_dir: str | Path, cfg: HilConfig | None = None, progres
         plot_image_error(out, report)
     except Exception as exc:  # noqa: BLE001 - a plot must not lose the report
         log.error("hil_image_error.png not written: %r", exc)
+    if interrupted is not None:
+        raise interrupted
     return report
 
 

@@ -34,21 +34,60 @@ _EPOCH_2015 = 1420070400          # signing timestamps count 10 us units since 2
 KEY_ENV = "HELIVS_MAVLINK_KEY"
 
 
-def load_key(path: str | os.PathLike | None = None, env: str | None = None) -> bytes | None:
-    """Read a 32-byte signing key from a file (32 raw bytes or 64 hex digits) or an env variable.
+class SigningKeyError(ValueError):
+    """A signing key that cannot be used (missing, unreadable, wrong size, not hex), or an
+    environment variable named for it that is unset or empty."""
 
-    Returns None when neither is given; raises ValueError for a key of the wrong size.
+
+def _parse_key(raw: bytes, where: str) -> bytes:
+    """32 raw bytes, or 64 hex digits (surrounding whitespace allowed)."""
+    if len(raw) == 32:
+        return raw
+    try:
+        text = raw.decode("ascii").strip()
+    except UnicodeDecodeError:
+        raise SigningKeyError(f"{where}: {len(raw)} bytes, not ASCII: want 32 raw bytes or 64 hex digits") from None
+    if not text:
+        raise SigningKeyError(f"{where}: empty: want 32 raw bytes or 64 hex digits")
+    if any(c not in "0123456789abcdefABCDEF" for c in text):
+        raise SigningKeyError(f"{where}: {len(raw)} bytes, neither 32 raw bytes nor hex digits "
+                              f"(want 32 raw bytes or 64 hex digits)")
+    if len(text) != 64:
+        raise SigningKeyError(f"{where}: {len(text)} hex digits, want 64 (a 32-byte key)")
+    return bytes.fromhex(text)
+
+
+def load_key(path: str | os.PathLike | None = None, env: str | None = None) -> bytes | None:
+    """Read a 32-byte signing key from a file (32 raw bytes or 64 hex digits) or an env variable
+    (64 hex digits).
+
+    Returns None when neither is given; raises SigningKeyError (a ValueError) for every key that
+    cannot be used: a missing, unreadable or directory path, an empty file, a wrong size, non-hex
+    text, an env variable that is unset or empty.
     """
     if path is not None:
-        raw = Path(path).read_bytes()
-        key = raw if len(raw) == 32 else bytes.fromhex(raw.decode("ascii").strip())
-    elif env is not None and os.environ.get(env):
-        key = bytes.fromhex(os.environ[env].strip())
-    else:
-        return None
-    if len(key) != 32:
-        raise ValueError(f"a MAVLink signing key has 32 bytes, got {len(key)}")
-    return key
+        p = Path(path)
+        where = f"signing key file {str(path)!r}"
+        try:
+            raw = p.read_bytes()
+        except FileNotFoundError:
+            raise SigningKeyError(f"{where}: no such file") from None
+        except IsADirectoryError:
+            raise SigningKeyError(f"{where}: is a directory") from None
+        except PermissionError:
+            raise SigningKeyError(f"{where}: not readable (permission denied)") from None
+        except OSError as exc:
+            raise SigningKeyError(f"{where}: cannot be read ({exc.strerror or exc})") from None
+        return _parse_key(raw, where)
+    if env is not None:
+        if not env or not all(c.isalnum() or c == "_" for c in env):
+            raise SigningKeyError(f"--signing-key-env {env!r}: not an environment variable name")
+        value = os.environ.get(env)
+        if not value or not value.strip():
+            raise SigningKeyError(f"environment variable {env} is {'empty' if value is not None else 'not set'}: "
+                                  f"it should hold the key as 64 hex digits")
+        return _parse_key(value.encode("utf-8", "surrogateescape"), f"environment variable {env}")
+    return None
 
 
 @dataclass(frozen=True)

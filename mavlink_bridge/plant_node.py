@@ -44,7 +44,7 @@ from mavlink_bridge.onboard import FailsafeConfig, FailsafeEpisode, InverseDynam
 from mavlink_bridge.pacer import RealtimePacer
 from run_core.direct import divergence_reason, resolve_fmu, steps_per_second
 from run_core.results import RunRecorder
-from run_core.scenario import Scenario
+from run_core.scenario import Scenario, ScenarioError
 
 log = logging.getLogger("helivs.bridge")
 mav = codec.mav
@@ -253,7 +253,7 @@ class PlantNode:
         """
         for name in ("input_delay_s", "pixel_noise_px"):
             if getattr(scenario, name, 0.0):
-                raise ValueError(f"scenario.{name} is implemented by the direct transport only "
+                raise ScenarioError(f"run.{name} is implemented by the direct transport only "
                                  f"(over MAVLink use `helivs hil --impair` for link delay)")
         cfg, h = self.cfg, scenario.period_s
         self.h = h

@@ -18,6 +18,15 @@ import time
 from typing import Protocol
 
 
+class TransportError(ValueError):
+    """A transport URL or device that cannot be opened (bad URL, unknown host, a serial device
+    that is missing or busy): the user's to fix."""
+
+
+class PortBusyError(OSError):
+    """A port that cannot be bound (in use, or not ours to bind): raised by :func:`bind_or_explain`."""
+
+
 def bind_or_explain(sock: socket.socket, host: str, port: int, kind: str, purpose: str = "",
                     hint: str = "") -> None:
     """Bind ``sock`` to (host, port); if that fails, close it and raise an OSError naming the port.
@@ -30,7 +39,7 @@ def bind_or_explain(sock: socket.socket, host: str, port: int, kind: str, purpos
     except OSError as exc:
         sock.close()
         what = f"{kind} port {host}:{port}" + (f" for {purpose}" if purpose else "")
-        raise OSError(exc.errno, f"{what} is busy ({exc.strerror})" + (f": {hint}" if hint else "")) from None
+        raise PortBusyError(exc.errno, f"{what} is busy ({exc.strerror})" + (f": {hint}" if hint else "")) from None
 
 class Transport(Protocol):
     """What :class:`mavlink_bridge.link.Link` needs from a transport."""
@@ -74,7 +83,11 @@ class UdpTransport(_Closing):
         if listen:
             bind_or_explain(self.sock, host, port, "UDP", "the MAVLink link")
         else:                      # bound by the first sendto; nothing can arrive before it
-            self.peer = (socket.gethostbyname(host), port)
+            try:
+                self.peer = (socket.gethostbyname(host), port)
+            except OSError as exc:
+                self.sock.close()
+                raise TransportError(f"udpout:{host}:{port}: unknown host ({exc})") from None
         self.listen = listen
         self.send_errors = 0
 
@@ -173,7 +186,10 @@ class SerialTransport(_Closing):
             import serial
         except ImportError as exc:
             raise RuntimeError("the serial transport needs pyserial (pip install pyserial)") from exc
-        self.port = serial.Serial(device, baud, timeout=0, write_timeout=1.0, exclusive=True)
+        try:
+            self.port = serial.Serial(device, baud, timeout=0, write_timeout=1.0, exclusive=True)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise TransportError(f"serial:{device}:{baud}: cannot open the device ({exc})") from None
         self.send_errors = 0
 
     def send(self, data: bytes) -> None:
@@ -225,18 +241,25 @@ class MemoryTransport(_Closing):
 
 
 def open_transport(url: str) -> Transport:
-    """Open a transport from a URL (see module docstring)."""
+    """Open a transport from a URL (see module docstring); TransportError for a bad URL or a
+    device that cannot be opened, PortBusyError for a port that cannot be bound."""
     scheme, _, rest = url.partition(":")
     if scheme in ("udpin", "udp", "udpout"):
         host, _, port = rest.rpartition(":")
-        if not host or not port.isdigit():
-            raise ValueError(f"bad UDP URL {url!r}: want udpin:HOST:PORT or udpout:HOST:PORT")
-        return UdpTransport(host, int(port), listen=scheme != "udpout")
+        if not host or not port.isdigit() or not 0 <= int(port) <= 65535 or (scheme == "udpout" and int(port) == 0):
+            raise TransportError(f"bad UDP URL {url!r}: want udpin:HOST:PORT or udpout:HOST:PORT "
+                                 f"(PORT 1..65535; 0 = any free port for udpin)")
+        try:
+            return UdpTransport(host, int(port), listen=scheme != "udpout")
+        except PortBusyError:
+            raise
+        except OSError as exc:
+            raise TransportError(f"{url}: cannot open ({exc.strerror or exc})") from None
     if scheme == "serial":
         url = rest
     device, _, baud = url.rpartition(":")
     if device.startswith("/dev/") or device.upper().startswith("COM"):
-        if not baud.isdigit():
-            raise ValueError(f"bad serial URL {url!r}: want serial:DEVICE:BAUD")
+        if not baud.isdigit() or int(baud) <= 0:
+            raise TransportError(f"bad serial URL {url!r}: want serial:DEVICE:BAUD")
         return SerialTransport(device, int(baud))
-    raise ValueError(f"unknown transport URL {url!r} (udpin:, udpout:, serial:DEVICE:BAUD)")
+    raise TransportError(f"unknown transport URL {url!r} (udpin:HOST:PORT, udpout:HOST:PORT, serial:DEVICE:BAUD)")

@@ -173,7 +173,8 @@ def run_direct(scenario, out_dir: str | Path, progress=None, *, fmu_path: str | 
     except FMUError as exc:       # e.g. a parameter the FMU refuses (m <= 0): a bad scenario, not an outcome
         diverged, reason, failure = True, f"plant refused the scenario: {exc}", exc
     except BaseException as exc:  # noqa: BLE001 - record, write what we have, then re-raise
-        diverged, reason, failure = True, f"internal error: {exc!r}", exc
+        diverged, failure = True, exc
+        reason = "interrupted" if isinstance(exc, KeyboardInterrupt) else f"internal error: {exc!r}"
     finally:
         rec.close()
     extra = {"transport": "direct", "input_delay_s": delay_steps * h, "pixel_noise_px": noise.sigma, "wall_time_s": time.perf_counter() - wall0,

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from mavlink_bridge import dialect
 from mavlink_bridge.plant_node import PlantNode, PlantNodeConfig
+from run_core.outdir import prepare_out_dir
 from run_core.scenario import load_scenario
 
 from .common import add_fmi_option, add_link_options, fmu_for, id_pair, open_link, setup_logging
@@ -40,9 +41,8 @@ def add_parser(sub) -> None:
 def _run(args: argparse.Namespace) -> int:
     setup_logging()
     scenario = load_scenario(args.scenario, duration_s=args.duration)
+    out = prepare_out_dir(args.out)
     fmu = fmu_for(args)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     cfg = PlantNodeConfig(mode=args.mode, controller_mode=args.controller_mode,
                           controller_ids=args.controller_ids,
                           setpoint_timeout_s=args.setpoint_timeout, startup_timeout_s=args.startup_timeout)

@@ -9,11 +9,13 @@ from pathlib import Path
 
 from campaign.report import write_report
 from campaign.runner import run_campaign
-from campaign.spec import CampaignError, load_campaign
-from campaign.store import StoreError
-from fmu_plant import BuildError, ensure_fmu
+from campaign.spec import load_campaign
+from fmu_plant import ensure_fmu
 from mavlink_bridge.cosim import run_cosim
+from run_core.outdir import prepare_out_dir
 from run_core.scenario import build_scenario
+
+from .common import UsageError
 
 EPILOG = """\
 campaign file (TOML), see docs/campaign.md and campaigns/robustness.toml:
@@ -57,8 +59,8 @@ examples:
   helivs campaign campaigns/robustness.toml --out runs/robustness --report-only
   helivs campaign campaigns/robustness.toml --out runs/robustness --only robust/00042
   helivs campaign campaigns/smoke.toml --out runs/smoke-fmi3 --fmi 3   # on the FMI 3.0 FMU
-exit status: 0 all runs recorded, 1 some run failed (raised), 2 bad usage or campaign file,
-130 interrupted (rerun with --resume).
+exit status: the table of `helivs --help` (here 1 = some run failed; after an interrupt, 130 or
+143, rerun with --resume).
 """
 
 
@@ -114,9 +116,8 @@ def _only(spec, out: Path, run_id: str, fmu: Path) -> int:
         variant, index = run_id.split("/")
         task = spec.task(variant, int(index))
     except (ValueError, KeyError, IndexError) as exc:
-        print(f"error: --only {run_id!r}: expected VARIANT/INDEX of this campaign ({exc})", file=sys.stderr)
-        return 2
-    dest = out / "rerun" / f"{task.variant}-{task.index:05d}"
+        raise UsageError(f"--only {run_id!r}: expected VARIANT/INDEX of this campaign ({exc})") from None
+    dest = prepare_out_dir(out / "rerun" / f"{task.variant}-{task.index:05d}")
     print(json.dumps({"run_id": task.run_id, "values": task.values}, default=str), file=sys.stderr)
     scenario = build_scenario(task.doc, source=f"campaign {task.run_id}")
     summary = run_cosim(scenario, dest, transport=task.transport, fmu_path=fmu)
@@ -135,37 +136,33 @@ def _run(args: argparse.Namespace) -> int:
         if not args.quiet:
             print(msg, file=sys.stderr, flush=True)
 
+    spec = load_campaign(args.campaign, runs=args.runs, duration_s=args.duration, seed=args.seed)
+    spec.validate()
+    out = Path(args.out)
+    if args.dry_run:
+        for t in spec.tasks():
+            print(json.dumps({"run_id": t.run_id, "cell": t.cell, "replicate": t.replicate,
+                              "values": t.values}, default=str))
+        return 0
+    if args.only:
+        return _only(spec, out, args.only, _fmu(args))
+    if args.report_only:
+        if not (out / "runs.csv").is_file():
+            raise UsageError(f"--report-only: {out}/runs.csv does not exist")
+        print(write_report(out, spec))
+        return 0
+    if args.retry_failed and not args.resume:
+        raise UsageError("--retry-failed needs --resume")
+    if args.workers is not None and args.workers < 0:
+        raise UsageError("--workers must be >= 0")
+    prepare_out_dir(out, marker=False)
     try:
-        spec = load_campaign(args.campaign, runs=args.runs, duration_s=args.duration, seed=args.seed)
-        out = Path(args.out)
-        if args.dry_run:
-            for t in spec.tasks():
-                print(json.dumps({"run_id": t.run_id, "cell": t.cell, "replicate": t.replicate,
-                                  "values": t.values}, default=str))
-            return 0
-        if args.only:
-            return _only(spec, out, args.only, _fmu(args))
-        if args.report_only:
-            if not (out / "runs.csv").exists():
-                print(f"error: {out}/runs.csv does not exist", file=sys.stderr)
-                return 2
-            print(write_report(out, spec))
-            return 0
-        if args.retry_failed and not args.resume:
-            print("error: --retry-failed needs --resume", file=sys.stderr)
-            return 2
-        if args.workers is not None and args.workers < 0:
-            print("error: --workers must be >= 0", file=sys.stderr)
-            return 2
         res = run_campaign(spec, out, workers=args.workers, scheduler=args.scheduler, resume=args.resume,
                            fmu_path=_fmu(args), progress=not args.quiet, report=not args.no_report, info=info,
                            retry_failed=args.retry_failed)
-    except (CampaignError, StoreError, BuildError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
-        print("\ninterrupted: every finished run is in runs.csv; rerun with --resume", file=sys.stderr)
-        return 130
+        print("\nhelivs campaign: every finished run is in runs.csv; rerun with --resume", file=sys.stderr)
+        raise
     info(f"{res.recorded}/{res.total} runs recorded ({res.ran} run now, {res.skipped} already done), "
          f"{res.failed} failed, {res.converged} converged, {res.wall_s:.1f} s")
     if res.report:

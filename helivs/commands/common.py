@@ -1,15 +1,117 @@
-"""Pieces shared by the subcommands: link options, the FMI version option, the progress line,
-logging, id pairs."""
+"""Pieces shared by the subcommands: the exit codes and the one error/signal handler
+(:func:`run_command`), link options, the FMI version option, the progress line, logging, id
+pairs."""
 from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
+import traceback
 from pathlib import Path
 
 from fmu_plant import ensure_fmu
 from mavlink_bridge.link import KEY_ENV, Link, LinkConfig, load_key
 from mavlink_bridge.transport import open_transport
+
+#: Exit statuses of every ``helivs`` command (README.md "Exit status" and ``helivs --help``).
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_BUG, EXIT_SIGINT, EXIT_SIGTERM = 0, 1, 2, 70, 130, 143
+EXIT_CODES_TEXT = """\
+exit status (every command):
+  0    done: the run completed (stability: stable and every cross-check agrees; campaign: every
+       run recorded)
+  1    done, but the outcome is bad: the run diverged or ended in the failsafe (stability:
+       unstable or a cross-check disagrees; campaign: some run failed)
+  2    refused, nothing run: a user error (bad scenario or campaign file or value, bad option,
+       --connect URL, busy port, signing key, unusable --out, no C compiler, link budget), one line
+       on stderr starting "helivs COMMAND: error:"
+  3, 4 helivs controller only: the vehicle went silent (3), a non-finite command (4)
+  70   internal error: a bug in helivs (the traceback is printed: please report it)
+  130  interrupted (SIGINT, Ctrl-C) / 143 terminated (SIGTERM): children ended, summary.json (and
+       hil_report.json) written with reason "interrupted"
+"""
+
+
+class UsageError(Exception):
+    """A command-line combination a command refuses (exit 2, one line)."""
+
+
+class Terminated(KeyboardInterrupt):
+    """Raised by the SIGTERM handler of :func:`run_command`: a KeyboardInterrupt, so every
+    ``finally`` and ``except KeyboardInterrupt`` that winds a run up (summary.json with reason
+    "interrupted", children ended) runs for SIGTERM exactly as for Ctrl-C."""
+
+
+#: The exception types that are the user's to fix (one line on stderr and exit 2, no traceback),
+#: as (module, class name). Looked up among the modules this process has imported (an error of a
+#: module never imported cannot have been raised), so the controller process, which imports
+#: helivs.commands.controller alone, does not load stability or campaign to start.
+USER_ERRORS: tuple[tuple[str, str], ...] = (
+    ("helivs.commands.common", "UsageError"),
+    ("run_core.scenario", "ScenarioError"),          # scenario file, value, schema
+    ("run_core.outdir", "OutputDirError"),           # --out a file, under a file, unwritable, not empty
+    ("campaign.spec", "CampaignError"),              # campaign file
+    ("campaign.store", "StoreError"),                # campaign results folder
+    ("campaign.runner", "MissingExtra"),             # dask not installed
+    ("hil.config", "HilError"),                      # HIL options, link budget
+    ("hil.impair", "SpecError"),                     # --impair
+    ("sitl.runner", "SitlError"),                    # SITL binary, startup
+    ("fmu_plant.build", "BuildError"),               # no C compiler, build failed
+    ("fmu_plant.driver", "FMUError"),                # the plant refused the scenario's parameters
+    ("stability.common", "StabilityError"),          # no equilibrium for the scenario
+    ("mavlink_bridge.link", "SigningKeyError"),      # --signing-key-file / --signing-key-env
+    ("mavlink_bridge.transport", "TransportError"),  # --connect URL, serial device
+    ("mavlink_bridge.transport", "PortBusyError"),   # a port in use
+)
+
+
+def user_error_types() -> tuple[type[BaseException], ...]:
+    """The classes of :data:`USER_ERRORS` among the imported modules."""
+    return tuple(getattr(sys.modules[m], n) for m, n in USER_ERRORS if m in sys.modules
+                 and hasattr(sys.modules[m], n))
+
+
+def one_line(exc: BaseException) -> str:
+    """The message of ``exc`` on one line."""
+    text = "; ".join(part.strip() for part in str(exc).splitlines() if part.strip())
+    return text or type(exc).__name__
+
+
+_terminating = False
+
+
+def _on_sigterm(signum, frame):
+    global _terminating
+    if _terminating:          # a second SIGTERM while winding up: let the wind-up finish
+        return
+    _terminating = True
+    raise Terminated()
+
+
+def run_command(name: str, func, args: argparse.Namespace) -> int:
+    """Run ``func(args)`` as ``helivs NAME``: the one place where user errors, signals and bugs
+    become exit statuses (:data:`EXIT_CODES_TEXT`). SIGTERM raises :class:`Terminated` while it
+    runs."""
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    nl = "\n" if sys.stderr.isatty() else ""        # end a progress line drawn in place
+    try:
+        return func(args)
+    except Terminated:
+        print(f"{nl}helivs {name}: terminated (SIGTERM)", file=sys.stderr)
+        return EXIT_SIGTERM
+    except KeyboardInterrupt:
+        print(f"{nl}helivs {name}: interrupted", file=sys.stderr)
+        return EXIT_SIGINT
+    except Exception as exc:  # noqa: BLE001 - sorted here: the user's error, or a bug
+        if isinstance(exc, user_error_types()):
+            print(f"{nl}helivs {name}: error: {one_line(exc)}", file=sys.stderr)
+            return EXIT_USAGE
+        traceback.print_exc()
+        print(f"helivs {name}: internal error (a bug; the traceback is above)", file=sys.stderr)
+        return EXIT_BUG
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
 
 LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s: %(message)s"
 
@@ -64,7 +166,8 @@ def add_signing_options(p: argparse.ArgumentParser) -> None:
 
 
 def open_link(args: argparse.Namespace, tlog: Path | None) -> Link:
-    """Open ``args.connect`` as a Link with the ids and signing of ``args``; truncates ``tlog``."""
+    """Open ``args.connect`` as a Link with the ids and signing of ``args``; truncates ``tlog``.
+    Raises SigningKeyError, TransportError or PortBusyError (user errors)."""
     key = load_key(args.signing_key_file, args.signing_key_env)
     if tlog is not None:
         tlog.unlink(missing_ok=True)

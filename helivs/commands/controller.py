@@ -19,7 +19,7 @@ from mavlink_bridge.controller_node import (
 )
 from run_core.scenario import load_scenario
 
-from .common import add_link_options, id_pair, open_link, setup_logging
+from .common import add_link_options, id_pair, open_link, run_command, setup_logging
 
 
 def add_parser(sub) -> None:
@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="helivs")
     add_parser(p.add_subparsers(dest="command", required=True))
     args = p.parse_args(["controller", *(sys.argv[1:] if argv is None else argv)])
-    return args.func(args)
+    return run_command("controller", args.func, args)
 
 
 if __name__ == "__main__":

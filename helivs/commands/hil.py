@@ -3,15 +3,14 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
-from fmu_plant import BuildError
 from hil.config import Fault, HilConfig, HilError, budget_report
 from hil.impair import ImpairSpec, SpecError, parse_time
 from hil.rehearsal import run_hil
 from hil.report import summary_text
 from mavlink_bridge.link import load_key
-from run_core.scenario import ScenarioError, load_scenario
+from run_core.outdir import prepare_out_dir
+from run_core.scenario import load_scenario
 
 from .common import add_fmi_option, add_signing_options, fmu_for, progress_line, setup_logging
 
@@ -51,7 +50,8 @@ examples:
   helivs hil hil --link udp --impair outage@3:0.5 --out runs/hil-outage
   helivs hil hil --link serial --baud 57600 --budget-only     (refused: the rates do not fit)
 
-exit status: 0 completed, 1 diverged or ended in the failsafe, 2 refused (options, link budget).""")
+exit status: the table of `helivs --help` (1 = diverged or ended in the failsafe, 2 = refused:
+options, link budget).""")
     p.add_argument("scenario", nargs="?", default="paper", help="scenario TOML or name (default: paper; "
                    "`hil` is a 10 s run near hover, see docs/hil.md)")
     p.add_argument("--link", choices=("udp", "serial"), default="udp", help="default: udp")
@@ -124,22 +124,19 @@ def config_from_args(args: argparse.Namespace) -> HilConfig:
 def _run(args: argparse.Namespace) -> int:
     """``helivs hil``: see ``--help`` and docs/hil.md; returns the exit status."""
     setup_logging()
-    try:
-        cfg = config_from_args(args)
-        scenario = load_scenario(args.scenario, duration_s=args.duration)
-        if args.budget_only:
-            bud = budget_report(scenario, cfg)
-            print(bud["table"])
-            if bud["verdict"]:
-                print(("REFUSED: " if not bud["fits"] else "WARNING: ") + bud["verdict"])
-            return EXIT_OK if bud["fits"] else EXIT_USAGE
-        cfg.fmu_path = str(fmu_for(args))
-        out = Path(args.out or f"runs/hil-{scenario.name}")
-        print(budget_report(scenario, cfg)["table"], file=sys.stderr)
-        report = run_hil(scenario, out, cfg, progress=None if args.quiet else progress_line)
-    except (HilError, ScenarioError, BuildError) as exc:
-        print(f"helivs hil: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+    cfg = config_from_args(args)
+    scenario = load_scenario(args.scenario, duration_s=args.duration)
+    cfg.check(scenario.duration_s)
+    if args.budget_only:
+        bud = budget_report(scenario, cfg)
+        print(bud["table"])
+        if bud["verdict"]:
+            print(("REFUSED: " if not bud["fits"] else "WARNING: ") + bud["verdict"])
+        return EXIT_OK if bud["fits"] else EXIT_USAGE
+    out = prepare_out_dir(args.out or f"runs/hil-{scenario.name}")
+    cfg.fmu_path = str(fmu_for(args))
+    print(budget_report(scenario, cfg)["table"], file=sys.stderr)
+    report = run_hil(scenario, out, cfg, progress=None if args.quiet else progress_line)
     if not args.quiet:
         print(file=sys.stderr)
     print(summary_text(report))

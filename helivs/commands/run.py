@@ -6,11 +6,12 @@ import json
 import sys
 from pathlib import Path
 
-from fmu_plant import BuildError, FMUError
+from fmu_plant import FMUError
 from mavlink_bridge.cosim import run_cosim
-from run_core.scenario import ScenarioError, load_scenario
+from run_core.outdir import prepare_out_dir
+from run_core.scenario import load_scenario
 
-from .common import add_fmi_option, fmu_for, progress_line
+from .common import UsageError, add_fmi_option, fmu_for, progress_line
 
 DEFAULT_SCENARIO = "paper"
 
@@ -34,28 +35,19 @@ def add_parser(sub) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    try:
-        scenario = load_scenario(args.scenario, duration_s=args.duration)
-    except ScenarioError as exc:
-        print(f"helivs run: {exc}", file=sys.stderr)
-        return 2
+    """Exit 0 completed, 1 diverged; user errors raise (helivs.commands.common.run_command)."""
+    scenario = load_scenario(args.scenario, duration_s=args.duration)
     if args.transport == "direct" and args.controller_mode == "rate":
-        print("helivs run: rate mode needs the plant node's body-rate loop (an autopilot's job); "
-              "use a MAVLink transport (udp, serial, memory)", file=sys.stderr)
-        return 2
-    try:
-        fmu = fmu_for(args)
-    except BuildError as exc:
-        print(f"helivs run: {exc}", file=sys.stderr)
-        return 2
-    out = Path(args.out or f"runs/{scenario.name}")
+        raise UsageError("rate mode needs the plant node's body-rate loop (an autopilot's job); "
+                         "use a MAVLink transport (udp, serial, memory)")
+    out = prepare_out_dir(args.out or f"runs/{scenario.name}")
+    fmu = fmu_for(args)
     progress = None if args.quiet else progress_line
     try:
         summary = run_cosim(scenario, out, transport=args.transport, mode=args.mode,
                             controller_mode=args.controller_mode, progress=progress, fmu_path=fmu)
     except FMUError as exc:
-        print(f"\nhelivs run: the plant refused the scenario: {exc} (summary in {out}/)", file=sys.stderr)
-        return 2
+        raise UsageError(f"the plant refused the scenario: {exc} (summary in {out}/)") from None
     if progress:
         print(file=sys.stderr)
     print(json.dumps(summary, indent=2))

@@ -3,11 +3,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
-from run_core.scenario import ScenarioError, load_scenario
-from sitl.runner import ARDUPILOT_ENV, PX4_ENV, SitlError, fly, resolve_binary
+from run_core.outdir import prepare_out_dir
+from run_core.scenario import load_scenario
+from sitl.runner import ARDUPILOT_ENV, PX4_ENV, fly, resolve_binary
 
 from .common import setup_logging
 
@@ -40,18 +40,14 @@ def add_parser(sub) -> None:
 def _run(args: argparse.Namespace) -> int:
     """Exit 0 completed, 1 diverged, 2 could not fly (the reason on stderr)."""
     setup_logging()
-    try:
-        scenario = load_scenario(args.scenario, duration_s=args.duration)
-        env = ARDUPILOT_ENV if args.autopilot == "ardupilot" else PX4_ENV
-        binary = resolve_binary(args.binary, env, "ArduPilot" if args.autopilot == "ardupilot" else "PX4")
-        out = Path(args.out or f"runs/sitl-{args.autopilot}-{scenario.name}")
-        extra = ({"defaults": Path(args.defaults) if args.defaults else None} if args.autopilot == "ardupilot"
-                 else {"rootfs": Path(args.rootfs) if args.rootfs else None, "autostart": args.autostart})
-        summary = fly(args.autopilot, scenario, out, binary, camera_rate_hz=args.camera_rate,
-                      speedup=args.speedup, ready_timeout_s=args.ready_timeout,
-                      climb_timeout_s=args.climb_timeout, factory=args.factory, **extra)
-    except (SitlError, ScenarioError) as exc:
-        print(f"helivs sitl: error: {exc}", file=sys.stderr)
-        return 2
+    scenario = load_scenario(args.scenario, duration_s=args.duration)
+    env = ARDUPILOT_ENV if args.autopilot == "ardupilot" else PX4_ENV
+    binary = resolve_binary(args.binary, env, "ArduPilot" if args.autopilot == "ardupilot" else "PX4")
+    out = prepare_out_dir(args.out or f"runs/sitl-{args.autopilot}-{scenario.name}")
+    extra = ({"defaults": Path(args.defaults) if args.defaults else None} if args.autopilot == "ardupilot"
+             else {"rootfs": Path(args.rootfs) if args.rootfs else None, "autostart": args.autostart})
+    summary = fly(args.autopilot, scenario, out, binary, camera_rate_hz=args.camera_rate,
+                  speedup=args.speedup, ready_timeout_s=args.ready_timeout,
+                  climb_timeout_s=args.climb_timeout, factory=args.factory, **extra)
     print(json.dumps(summary, indent=2, default=float))
     return 1 if summary.get("diverged") else 0

@@ -2,15 +2,15 @@
 from __future__ import annotations
 
 import argparse
-import sys
 import textwrap
 from pathlib import Path
 
 from run_core.jsonio import write_json
+from run_core.outdir import prepare_out_dir
 from run_core.scenario import load_scenario
 from stability import analyse, nonlinear_cross_check, summary_text, write_plots
 
-from .common import add_fmi_option, fmu_for
+from .common import UsageError, add_fmi_option, fmu_for
 
 
 def _parse_estimate(text: str):
@@ -41,8 +41,8 @@ def add_parser(sub) -> None:
                "  helivs stability paper-true --json s.json --plots figs/\n"
                "  helivs stability paper --estimate 1.3 --no-cross-check\n"
                "  helivs stability paper --fmi 3           # the FMI 3.0 FMU\n\n"
-               "Exit status: 0 if the sampled closed loop is stable and every cross-check\n"
-               "agrees, 1 otherwise, 2 on errors.  See docs/stability.md.")
+               "Exit status: the table of `helivs --help` (0 = the sampled closed loop is\n"
+               "stable and every cross-check agrees, 1 otherwise).  See docs/stability.md.")
     p.add_argument("scenario", nargs="?", default="paper",
                    help="scenario TOML file or name in scenarios/ (default: paper)")
     p.add_argument("--json", metavar="FILE", help="write the results as JSON to FILE")
@@ -66,22 +66,24 @@ def add_parser(sub) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     """Exit 0 if the sampled loop is stable and every cross-check agrees, 1 otherwise, 2 on errors."""
-    try:
-        scenario = load_scenario(args.scenario)
-        rep = analyse(scenario, args.estimate, fmu_path=fmu_for(args), verify_delay=not args.no_verify_delay)
-        if not args.no_cross_check:
-            if rep.stable:
-                nonlinear_cross_check(rep, args.cross_check_duration, out_dir=args.runs_dir)
-            else:
-                rep.cross_check = {"ran": False, "why": "the linearised loop is unstable: the "
-                                   "margins are not defined"}
-        files = write_plots(rep, args.plots) if args.plots else []
-    except Exception as exc:  # noqa: BLE001 - report and exit 2
-        print(f"helivs stability: error: {exc}", file=sys.stderr)
-        return 2
+    scenario = load_scenario(args.scenario)
+    if args.json:
+        json_dir = Path(args.json).parent
+        if Path(args.json).is_dir():
+            raise UsageError(f"--json {args.json}: is a directory (give a file name)")
+        prepare_out_dir(json_dir, "--json", marker=False)
+    plots = prepare_out_dir(args.plots, "--plots", marker=False) if args.plots else None
+    runs_dir = prepare_out_dir(args.runs_dir, "--runs-dir") if args.runs_dir else None
+    rep = analyse(scenario, args.estimate, fmu_path=fmu_for(args), verify_delay=not args.no_verify_delay)
+    if not args.no_cross_check:
+        if rep.stable:
+            nonlinear_cross_check(rep, args.cross_check_duration, out_dir=runs_dir)
+        else:
+            rep.cross_check = {"ran": False, "why": "the linearised loop is unstable: the "
+                               "margins are not defined"}
+    files = write_plots(rep, plots) if plots else []
     print(summary_text(rep))
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         write_json(args.json, rep.to_json())
         print(f"JSON written to {args.json}")
     for f in files:
