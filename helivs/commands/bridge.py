@@ -6,11 +6,20 @@ import json
 from pathlib import Path
 
 from mavlink_bridge import dialect
+from mavlink_bridge.link import Link, LinkConfig, load_key
+from mavlink_bridge.transport import open_transport
 from mavlink_bridge.plant_node import PlantNode, PlantNodeConfig
-from run_core.outdir import prepare_out_dir
 from run_core.scenario import load_scenario
 
-from .common import add_fmi_option, add_link_options, fmu_for, id_pair, open_link, setup_logging
+from .common import (
+    add_fmi_option,
+    add_link_options,
+    add_out_options,
+    fmu_for,
+    id_pair,
+    out_dir_for,
+    setup_logging,
+)
 
 
 def add_parser(sub) -> None:
@@ -22,7 +31,7 @@ def add_parser(sub) -> None:
     p.add_argument("scenario", nargs="?", default=None, help="scenario TOML or name (default: paper)")
     p.add_argument("--connect", default="udpin:127.0.0.1:14560", metavar="URL",
                    help="udpin:HOST:PORT, udpout:HOST:PORT or serial:DEVICE:BAUD (default: %(default)s)")
-    p.add_argument("--out", default="runs/bridge", metavar="DIR", help="result folder (default: %(default)s)")
+    add_out_options(p, "bridge-<scenario>")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--controller-mode", choices=("torque", "rate"), default="torque",
                    help="setpoints accepted: THRUST_TORQUE_SETPOINT or SET_ATTITUDE_TARGET rates+thrust")
@@ -41,12 +50,18 @@ def add_parser(sub) -> None:
 def _run(args: argparse.Namespace) -> int:
     setup_logging()
     scenario = load_scenario(args.scenario, duration_s=args.duration)
-    out = prepare_out_dir(args.out)
-    fmu = fmu_for(args)
+    key = load_key(args.signing_key_file, args.signing_key_env)   # key and URL refused before --out is made
+    transport = open_transport(args.connect)
+    try:
+        out = out_dir_for(args, f"bridge-{scenario.name}")
+        fmu = fmu_for(args)
+    except BaseException:
+        transport.close()
+        raise
     cfg = PlantNodeConfig(mode=args.mode, controller_mode=args.controller_mode,
                           controller_ids=args.controller_ids,
                           setpoint_timeout_s=args.setpoint_timeout, startup_timeout_s=args.startup_timeout)
-    with open_link(args, out / "link.tlog") as link:
+    with Link(transport, LinkConfig(args.sysid, args.compid, key, tlog=out / "link.tlog")) as link:
         summary = PlantNode(link, cfg).run(scenario, out, fmu_path=fmu)
     print(json.dumps(summary, indent=2))
     return 1 if summary["diverged"] else 0

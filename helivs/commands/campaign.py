@@ -12,7 +12,7 @@ from campaign.runner import run_campaign
 from campaign.spec import load_campaign
 from fmu_plant import ensure_fmu
 from mavlink_bridge.cosim import run_cosim
-from run_core.outdir import prepare_out_dir
+from run_core.outdir import fresh_out_dir, prepare_out_dir
 from run_core.scenario import build_scenario
 
 from .common import UsageError
@@ -98,7 +98,8 @@ def add_parser(sub) -> None:
     p.add_argument("--no-report", action="store_true", help="do not write the report at the end")
     p.add_argument("--only", metavar="VARIANT/INDEX",
                    help="rerun that one run here with full outputs (trajectory.csv, summary.json, figures) "
-                        "into DIR/rerun/VARIANT-INDEX and print its record; runs.csv is not touched")
+                        "into a fresh DIR/rerun/VARIANT-INDEX-<timestamp> and print its record; runs.csv "
+                        "is not touched")
     p.add_argument("--dry-run", action="store_true", help="print the runs' sampled values as JSON lines and exit")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument("-v", "--verbose", action="store_true", help="log at DEBUG level")
@@ -117,7 +118,7 @@ def _only(spec, out: Path, run_id: str, fmu: Path) -> int:
         task = spec.task(variant, int(index))
     except (ValueError, KeyError, IndexError) as exc:
         raise UsageError(f"--only {run_id!r}: expected VARIANT/INDEX of this campaign ({exc})") from None
-    dest = prepare_out_dir(out / "rerun" / f"{task.variant}-{task.index:05d}")
+    dest = fresh_out_dir(out / "rerun", f"{task.variant}-{task.index:05d}")
     print(json.dumps({"run_id": task.run_id, "values": task.values}, default=str), file=sys.stderr)
     scenario = build_scenario(task.doc, source=f"campaign {task.run_id}")
     summary = run_cosim(scenario, dest, transport=task.transport, fmu_path=fmu)
@@ -155,7 +156,7 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError("--retry-failed needs --resume")
     if args.workers is not None and args.workers < 0:
         raise UsageError("--workers must be >= 0")
-    prepare_out_dir(out, marker=False)
+    prepare_out_dir(out, marker=False, allow_existing=True)   # runs.csv and --resume decide what may be there
     try:
         res = run_campaign(spec, out, workers=args.workers, scheduler=args.scheduler, resume=args.resume,
                            fmu_path=_fmu(args), progress=not args.quiet, report=not args.no_report, info=info,

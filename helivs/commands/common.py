@@ -11,6 +11,7 @@ import traceback
 from pathlib import Path
 
 from fmu_plant import ensure_fmu
+from run_core.outdir import fresh_out_dir, prepare_out_dir
 from mavlink_bridge.link import KEY_ENV, Link, LinkConfig, load_key
 from mavlink_bridge.transport import open_transport
 
@@ -125,6 +126,28 @@ def setup_logging(level: int = logging.INFO) -> None:
 def progress_line(t: float, err: float) -> None:
     """The one-line progress display of long runs (stderr)."""
     print(f"\r  t = {t:7.2f} s   |dy| = {err:9.3f} px", end="", file=sys.stderr, flush=True)
+
+
+#: Where the default result folders go (``runs/<name>-<timestamp>``), relative to the current folder.
+RUNS_ROOT = "runs"
+
+
+def add_out_options(p: argparse.ArgumentParser, default_name: str) -> None:
+    """Add ``--out DIR`` and ``--force`` (the result-folder policy of run_core.outdir)."""
+    p.add_argument("--out", metavar="DIR",
+                   help=f"result folder; must be new or empty unless --force (default: a fresh "
+                        f"{RUNS_ROOT}/{default_name}-YYYYmmdd-HHMMSS for every run)")
+    p.add_argument("--force", action="store_true",
+                   help="clear a non-empty --out first (only a folder helivs made: it has .helivs-run or "
+                        "a summary.json); without it a non-empty --out is refused")
+
+
+def out_dir_for(args: argparse.Namespace, name: str) -> Path:
+    """``--out`` made ready (refused if not empty, cleared with ``--force``), or a fresh
+    ``runs/<name>-<timestamp>`` folder; raises run_core.outdir.OutputDirError."""
+    if args.out:
+        return prepare_out_dir(args.out, force=args.force)
+    return fresh_out_dir(RUNS_ROOT, name)
 
 
 def add_fmi_option(p: argparse.ArgumentParser, what: str = "the run") -> None:

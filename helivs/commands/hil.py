@@ -9,10 +9,17 @@ from hil.impair import ImpairSpec, SpecError, parse_time
 from hil.rehearsal import run_hil
 from hil.report import summary_text
 from mavlink_bridge.link import load_key
-from run_core.outdir import prepare_out_dir
 from run_core.scenario import load_scenario
 
-from .common import add_fmi_option, add_signing_options, fmu_for, progress_line, setup_logging
+from .common import (
+    add_fmi_option,
+    add_out_options,
+    add_signing_options,
+    fmu_for,
+    out_dir_for,
+    progress_line,
+    setup_logging,
+)
 
 EXIT_OK, EXIT_DIVERGED, EXIT_USAGE = 0, 1, 2
 
@@ -60,7 +67,7 @@ options, link budget).""")
     p.add_argument("--impair", default="", metavar="SPEC", help="link impairments (see below)")
     p.add_argument("--speed", type=float, default=1.0, metavar="K", help="speed factor, 1 = real time (default: 1)")
     p.add_argument("--fault", action="append", default=[], metavar="F", help="kill@T or restart@T:D (repeatable)")
-    p.add_argument("--out", required=False, metavar="DIR", help="result folder (default: runs/hil-<scenario>)")
+    add_out_options(p, "hil-<scenario>")
     p.add_argument("--duration", type=float, metavar="S", help="override the scenario duration, s")
     p.add_argument("--controller-mode", choices=("torque", "rate"), default="torque")
     p.add_argument("--factory", default="controller:make_controller", metavar="MODULE:FUNC",
@@ -133,7 +140,7 @@ def _run(args: argparse.Namespace) -> int:
         if bud["verdict"]:
             print(("REFUSED: " if not bud["fits"] else "WARNING: ") + bud["verdict"])
         return EXIT_OK if bud["fits"] else EXIT_USAGE
-    out = prepare_out_dir(args.out or f"runs/hil-{scenario.name}")
+    out = out_dir_for(args, f"hil-{scenario.name}")
     cfg.fmu_path = str(fmu_for(args))
     print(budget_report(scenario, cfg)["table"], file=sys.stderr)
     report = run_hil(scenario, out, cfg, progress=None if args.quiet else progress_line)

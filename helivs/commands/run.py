@@ -8,10 +8,9 @@ from pathlib import Path
 
 from fmu_plant import FMUError
 from mavlink_bridge.cosim import run_cosim
-from run_core.outdir import prepare_out_dir
 from run_core.scenario import load_scenario
 
-from .common import UsageError, add_fmi_option, fmu_for, progress_line
+from .common import UsageError, add_fmi_option, add_out_options, fmu_for, out_dir_for, progress_line
 
 DEFAULT_SCENARIO = "paper"
 
@@ -27,7 +26,7 @@ def add_parser(sub) -> None:
     r.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep", help="default: lockstep")
     r.add_argument("--controller-mode", choices=("torque", "rate"), default="torque",
                    help="thrust+torque setpoints (paper) or body rates+thrust (autopilot style)")
-    r.add_argument("--out", metavar="DIR", help="result folder (default: runs/<scenario name>)")
+    add_out_options(r, "<scenario>")
     r.add_argument("--duration", type=float, metavar="S", help="override the scenario duration, s")
     add_fmi_option(r)
     r.add_argument("-q", "--quiet", action="store_true", help="no progress line")
@@ -40,7 +39,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.transport == "direct" and args.controller_mode == "rate":
         raise UsageError("rate mode needs the plant node's body-rate loop (an autopilot's job); "
                          "use a MAVLink transport (udp, serial, memory)")
-    out = prepare_out_dir(args.out or f"runs/{scenario.name}")
+    out = out_dir_for(args, scenario.name)
     fmu = fmu_for(args)
     progress = None if args.quiet else progress_line
     try:

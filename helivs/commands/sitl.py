@@ -5,11 +5,10 @@ import argparse
 import json
 from pathlib import Path
 
-from run_core.outdir import prepare_out_dir
 from run_core.scenario import load_scenario
 from sitl.runner import ARDUPILOT_ENV, PX4_ENV, fly, resolve_binary
 
-from .common import setup_logging
+from .common import add_out_options, out_dir_for, setup_logging
 
 
 def add_parser(sub) -> None:
@@ -22,7 +21,7 @@ def add_parser(sub) -> None:
                                   f"(the binary: --binary or ${env}).")
         s.add_argument("scenario", nargs="?", default="paper", help="scenario TOML or name (default: paper)")
         s.add_argument("--binary", help=f"the SITL binary (default: ${env})")
-        s.add_argument("--out", help=f"result folder (default: runs/sitl-{name}-<scenario>)")
+        add_out_options(s, f"sitl-{name}-<scenario>")
         s.add_argument("--duration", type=float, help="vehicle-time seconds to fly after engagement")
         s.add_argument("--speedup", type=float, default=1.0, help="SITL speed-up (default 1)")
         s.add_argument("--camera-rate", type=float, default=50.0, help="image features and state streams, Hz")
@@ -43,7 +42,7 @@ def _run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario, duration_s=args.duration)
     env = ARDUPILOT_ENV if args.autopilot == "ardupilot" else PX4_ENV
     binary = resolve_binary(args.binary, env, "ArduPilot" if args.autopilot == "ardupilot" else "PX4")
-    out = prepare_out_dir(args.out or f"runs/sitl-{args.autopilot}-{scenario.name}")
+    out = out_dir_for(args, f"sitl-{args.autopilot}-{scenario.name}")
     extra = ({"defaults": Path(args.defaults) if args.defaults else None} if args.autopilot == "ardupilot"
              else {"rootfs": Path(args.rootfs) if args.rootfs else None, "autostart": args.autostart})
     summary = fly(args.autopilot, scenario, out, binary, camera_rate_hz=args.camera_rate,

@@ -56,7 +56,9 @@ def add_parser(sub) -> None:
     p.add_argument("--cross-check-duration", type=float, default=30.0, metavar="S",
                    help="simulated time of each cross-check run, s (default 30)")
     p.add_argument("--runs-dir", metavar="DIR",
-                   help="keep the cross-check runs (trajectory.csv, summary.json) in DIR")
+                   help="keep the cross-check runs (trajectory.csv, summary.json) in DIR (new or empty)")
+    p.add_argument("--force", action="store_true",
+                   help="clear a non-empty --runs-dir first (only one helivs made)")
     p.add_argument("--no-verify-delay", action="store_true",
                    help="skip the confirmation of the sampled delay margin by the exact "
                         "delayed loop (saves a few seconds)")
@@ -71,9 +73,9 @@ def _run(args: argparse.Namespace) -> int:
         json_dir = Path(args.json).parent
         if Path(args.json).is_dir():
             raise UsageError(f"--json {args.json}: is a directory (give a file name)")
-        prepare_out_dir(json_dir, "--json", marker=False)
-    plots = prepare_out_dir(args.plots, "--plots", marker=False) if args.plots else None
-    runs_dir = prepare_out_dir(args.runs_dir, "--runs-dir") if args.runs_dir else None
+        prepare_out_dir(json_dir, "--json", marker=False, allow_existing=True)
+    plots = prepare_out_dir(args.plots, "--plots", marker=False, allow_existing=True) if args.plots else None
+    runs_dir = prepare_out_dir(args.runs_dir, "--runs-dir", force=args.force) if args.runs_dir else None
     rep = analyse(scenario, args.estimate, fmu_path=fmu_for(args), verify_delay=not args.no_verify_delay)
     if not args.no_cross_check:
         if rep.stable:
