@@ -232,8 +232,14 @@ class PlantNode:
 
     def handshake(self, outputs: dict) -> None:
         """Repeat the t = 0 state until its setpoint arrives (raises ControllerLost)."""
-        deadline = time.perf_counter() + self.cfg.startup_timeout_s
+        start = time.perf_counter()
+        deadline = start + self.cfg.startup_timeout_s
+        next_note = start + 5.0
         while time.perf_counter() < deadline:
+            if time.perf_counter() >= next_note:
+                log.info("waiting for the controller's first setpoint: %.0f s of at most %g s",
+                         time.perf_counter() - start, self.cfg.startup_timeout_s)
+                next_note += 5.0
             self.publish(outputs, 0.0, heartbeat=True)
             if self.wait_setpoint(0, 0.1) is not None:
                 return

@@ -72,7 +72,7 @@ PAPER_NOTES_CONFIGS = (
 
 def analyse(scenario, estimate="scenario", fmu_path=None, verify_delay: bool = True,
             paper_notes: bool = True,
-            periods=(0.002, 0.005, 0.01, 0.02, 0.05, 0.1)) -> StabilityReport:
+            periods=(0.002, 0.005, 0.01, 0.02, 0.05, 0.1), progress=None) -> StabilityReport:
     """Run the linear analysis of ``scenario`` (everything but the nonlinear cross-checks).
 
     Parameters
@@ -92,6 +92,8 @@ def analyse(scenario, estimate="scenario", fmu_path=None, verify_delay: bool = T
         Evaluate :data:`PAPER_NOTES_CONFIGS`.
     periods : sequence of float or None
         Control periods (s) of :func:`period_sweep` (the scenario's is added); None skips it.
+    progress : callable(str) or None
+        Told the name of each phase as it starts (``helivs stability`` prints one line each).
 
     Returns
     -------
@@ -100,8 +102,10 @@ def analyse(scenario, estimate="scenario", fmu_path=None, verify_delay: bool = T
     if isinstance(scenario, (str, Path)):
         scenario = load_scenario(scenario)
     fmu, fmi_version = resolve_fmu(fmu_path)
+    say = progress or (lambda text: None)
     tm = {}
     t0 = time.perf_counter()
+    say("equilibrium and plant linearisation (FMU Model Exchange)")
     eq = find_equilibrium(scenario, fmu)
     P, P13 = linearize_plant(scenario, eq, fmu, full=True)
     Pa = analytic_plant(scenario.plant_params, eq)
@@ -112,12 +116,14 @@ def analyse(scenario, estimate="scenario", fmu_path=None, verify_delay: bool = T
     chk["eig13_minus_eig12_max"] = float(np.max(np.sort(np.abs(ev13))[1:] - np.sort(np.abs(ev12))))
     tm["plant"] = time.perf_counter() - t0
     t0 = time.perf_counter()
+    say("controller linearisation")
     h = scenario.period_s
     lin = linearize_controller(scenario, eq, estimate)
     lin0 = linearize_controller(scenario, eq, estimate, k1_scale=0.0)
     eq.residuals.update({k: v for k, v in lin.residuals.items()})
     tm["controller"] = time.perf_counter() - t0
     t0 = time.perf_counter()
+    say("closed loop, modes and loop margins")
     Pd = discretize_plant(P, h)
     cl = closed_loop(P, lin.continuous)
     cld = closed_loop(Pd, lin.discrete)
@@ -128,14 +134,18 @@ def analyse(scenario, estimate="scenario", fmu_path=None, verify_delay: bool = T
     mard = loop_margins(Pd, lin.discrete)
     tm["loop_and_margins"] = time.perf_counter() - t0
     t0 = time.perf_counter()
+    say("delay margin" + (" (then its check by the exact delayed loop: the longest phase; "
+                          "--no-verify-delay skips it)" if verify_delay else ""))
     dly = delay_margin(P, lin.continuous, lin.discrete, h, verify=verify_delay)
     tm["delay_margin"] = time.perf_counter() - t0
     t0 = time.perf_counter()
+    say("K1 gain margin")
     k1 = k1_gain_margin(scenario, eq, P, estimate, lin0=lin0, lin1=lin)
     tm["k1_margin"] = time.perf_counter() - t0
     notes = []
     if paper_notes:
         t0 = time.perf_counter()
+        say("the paper-notes configurations")
         for label, est, k1f, seen in PAPER_NOTES_CONFIGS:
             li = linearize_controller(scenario, eq, est, k1_scale=k1f)
             mo = modes(closed_loop(Pd, li.discrete))[0]
@@ -147,6 +157,7 @@ def analyse(scenario, estimate="scenario", fmu_path=None, verify_delay: bool = T
     sweep = []
     if periods:
         t0 = time.perf_counter()
+        say("control-period sweep")
         ps = sorted(set([h, *periods]))
         sweep = period_sweep(scenario, eq, P, estimate, ps)
         tm["period_sweep"] = time.perf_counter() - t0

@@ -176,7 +176,7 @@ def predicted_with_delay(report: StabilityReport, delay_s: float, pade_order: in
 
 def nonlinear_cross_check(report: StabilityReport, duration_s: float = 30.0,
                           delay_factors=(0.7, 1.5), k1_factors=(0.9, 1.1),
-                          decay_k1=(1.0,), out_dir=None) -> dict:
+                          decay_k1=(1.0,), out_dir=None, progress=None) -> dict:
     """The nonlinear cross-checks of the issue, in the FMU co-simulation.
 
     1. ``decay``: from :data:`DEFAULT_PERTURBATION`, the slowest mode decays at the predicted
@@ -185,6 +185,8 @@ def nonlinear_cross_check(report: StabilityReport, duration_s: float = 30.0,
        periods): converge below, not above (:func:`convergence`).
     3. ``k1``: K1 x ``k1_factors`` x the K1 gain margin: converge below, not above.
 
+    ``progress`` (callable(str) or None) is told each nonlinear run as it starts.
+
     Returns
     -------
     dict
@@ -192,10 +194,19 @@ def nonlinear_cross_check(report: StabilityReport, duration_s: float = 30.0,
         nonlinear outcome and ``agrees``; ``all_agree``; ``wall_time_s``.
     """
     t0 = time.perf_counter()
+    km0 = report.k1["sampled"]["upper"]
+    n_runs = len(decay_k1) + len(delay_factors) + (len(k1_factors) if math.isfinite(km0) else 0)
+    done = [0]
+
+    def say(what: str) -> None:
+        done[0] += 1
+        if progress is not None:
+            progress(f"nonlinear cross-check {done[0]}/{n_runs}: {what} ({duration_s:g} s simulated)")
     out = dict(duration_s=duration_s, perturbation=dict(DEFAULT_PERTURBATION), decay=[],
                delay=[], k1=[])
     sub = (lambda name: None) if out_dir is None else (lambda name: Path(out_dir) / name)
     for kf in decay_k1:
+        say(f"decay of the slowest mode, K1 x {kf:g}")
         run = nonlinear_run(report, duration_s, k1_scale=kf, out_dir=sub(f"decay_k1x{kf:g}"))
         md = modal_decay(report, run)
         md["agrees"] = bool(abs(md["measured_rate_1_s"] - md["predicted_rate_1_s"])
@@ -205,6 +216,7 @@ def nonlinear_cross_check(report: StabilityReport, duration_s: float = 30.0,
     dm = report.delay.get("sampled_s", report.delay["continuous_s"])
     for f in delay_factors:
         n = int(round(f * dm / h))
+        say(f"input delay {f:g} x the delay margin ({n * h:.3f} s)")
         run = nonlinear_run(report, duration_s, delay_s=n * h, out_dir=sub(f"delay_x{f:g}"))
         c = convergence(run)
         pred = "converges" if n * h < dm else "diverges"
@@ -216,6 +228,7 @@ def nonlinear_cross_check(report: StabilityReport, duration_s: float = 30.0,
     for f in k1_factors:
         if not math.isfinite(km):
             break
+        say(f"K1 at {f:g} x its gain margin")
         run = nonlinear_run(report, duration_s, k1_scale=f * km, out_dir=sub(f"k1_x{f:g}"))
         c = convergence(run)
         pred = "converges" if f < 1 else "diverges"

@@ -3,11 +3,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from mavlink_bridge import dialect
 from mavlink_bridge.link import Link, LinkConfig, load_key
-from mavlink_bridge.transport import open_transport
+from mavlink_bridge.transport import UdpTransport, open_transport
 from mavlink_bridge.plant_node import PlantNode, PlantNodeConfig
 from run_core.scenario import load_scenario
 
@@ -47,11 +48,26 @@ def add_parser(sub) -> None:
     p.set_defaults(func=_run)
 
 
+def _where(url: str, transport, scenario: str | None) -> str:
+    """Where the plant node listens (or sends), and the controller command that talks to it."""
+    scen = f" {scenario}" if scenario else ""
+    if isinstance(transport, UdpTransport) and transport.listen:
+        host, port = transport.address
+        return (f"listening on udpin:{host}:{port}; start the controller with: helivs controller{scen} "
+                f"--connect udpout:{'127.0.0.1' if host == '0.0.0.0' else host}:{port}")
+    if isinstance(transport, UdpTransport):
+        host, port = transport.peer
+        return (f"sending to udpout:{host}:{port}; start the controller with: helivs controller{scen} "
+                f"--connect udpin:{host}:{port}")
+    return f"on {url}; start the controller on the other end of the line"
+
+
 def _run(args: argparse.Namespace) -> int:
     setup_logging()
     scenario = load_scenario(args.scenario, duration_s=args.duration)
     key = load_key(args.signing_key_file, args.signing_key_env)   # key and URL refused before --out is made
     transport = open_transport(args.connect)
+    print(f"helivs bridge: {_where(args.connect, transport, args.scenario)}", file=sys.stderr, flush=True)
     try:
         out = out_dir_for(args, f"bridge-{scenario.name}")
         fmu = fmu_for(args)

@@ -7,6 +7,7 @@ import argparse
 import logging
 import signal
 import sys
+import time
 import traceback
 from pathlib import Path
 
@@ -124,8 +125,29 @@ def setup_logging(level: int = logging.INFO) -> None:
 
 
 def progress_line(t: float, err: float) -> None:
-    """The one-line progress display of long runs (stderr)."""
-    print(f"\r  t = {t:7.2f} s   |dy| = {err:9.3f} px", end="", file=sys.stderr, flush=True)
+    """The progress display of long runs on stderr: redrawn in place (``\\r``) on a terminal,
+    one line per update (about once per simulated second) elsewhere (a log file, a pipe)."""
+    text = f"  t = {t:7.2f} s   |dy| = {err:9.3f} px"
+    if sys.stderr.isatty():
+        print("\r" + text, end="", file=sys.stderr, flush=True)
+    else:
+        print(text, file=sys.stderr, flush=True)
+
+
+def end_progress() -> None:
+    """End the progress display (a newline after an in-place line on a terminal)."""
+    if sys.stderr.isatty():
+        print(file=sys.stderr, flush=True)
+
+
+def phase_printer(command: str):
+    """A ``progress(text)`` callback printing ``helivs COMMAND: [  12.3 s] text`` lines on
+    stderr (elapsed wall time since this call): the progress of phased work (stability)."""
+    t0 = time.monotonic()
+
+    def say(text: str) -> None:
+        print(f"helivs {command}: [{time.monotonic() - t0:6.1f} s] {text}", file=sys.stderr, flush=True)
+    return say
 
 
 #: Where the default result folders go (``runs/<name>-<timestamp>``), relative to the current folder.

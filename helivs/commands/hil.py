@@ -15,6 +15,7 @@ from .common import (
     add_fmi_option,
     add_out_options,
     add_signing_options,
+    end_progress,
     fmu_for,
     out_dir_for,
     progress_line,
@@ -145,7 +146,7 @@ def _run(args: argparse.Namespace) -> int:
     print(budget_report(scenario, cfg)["table"], file=sys.stderr)
     report = run_hil(scenario, out, cfg, progress=None if args.quiet else progress_line)
     if not args.quiet:
-        print(file=sys.stderr)
+        end_progress()
     print(summary_text(report))
     print(f"results in {out}/ (hil_report.json, hil_image_error.png)", file=sys.stderr)
     return EXIT_DIVERGED if report["result"]["diverged"] else EXIT_OK

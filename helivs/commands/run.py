@@ -10,7 +10,15 @@ from fmu_plant import FMUError
 from mavlink_bridge.cosim import run_cosim
 from run_core.scenario import load_scenario
 
-from .common import UsageError, add_fmi_option, add_out_options, fmu_for, out_dir_for, progress_line
+from .common import (
+    UsageError,
+    add_fmi_option,
+    add_out_options,
+    end_progress,
+    fmu_for,
+    out_dir_for,
+    progress_line,
+)
 
 DEFAULT_SCENARIO = "paper"
 
@@ -48,7 +56,7 @@ def _run(args: argparse.Namespace) -> int:
     except FMUError as exc:
         raise UsageError(f"the plant refused the scenario: {exc} (summary in {out}/)") from None
     if progress:
-        print(file=sys.stderr)
+        end_progress()
     print(json.dumps(summary, indent=2))
     print(f"results in {out}/", file=sys.stderr)
     return 1 if summary.get("diverged") else 0

@@ -10,7 +10,7 @@ from run_core.outdir import prepare_out_dir
 from run_core.scenario import load_scenario
 from stability import analyse, nonlinear_cross_check, summary_text, write_plots
 
-from .common import UsageError, add_fmi_option, fmu_for
+from .common import UsageError, add_fmi_option, fmu_for, phase_printer
 
 
 def _parse_estimate(text: str):
@@ -61,8 +61,10 @@ def add_parser(sub) -> None:
                    help="clear a non-empty --runs-dir first (only one helivs made)")
     p.add_argument("--no-verify-delay", action="store_true",
                    help="skip the confirmation of the sampled delay margin by the exact "
-                        "delayed loop (saves a few seconds)")
+                        "delayed loop (the longest phase of the analysis: about 10 s of 17 s on "
+                        "an idle 2-core machine, 30 s under load)")
     add_fmi_option(p, "the analysis (linearisation and cross-checks)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress lines (one per phase, on stderr)")
     p.set_defaults(func=_run)
 
 
@@ -76,14 +78,18 @@ def _run(args: argparse.Namespace) -> int:
         prepare_out_dir(json_dir, "--json", marker=False, allow_existing=True)
     plots = prepare_out_dir(args.plots, "--plots", marker=False, allow_existing=True) if args.plots else None
     runs_dir = prepare_out_dir(args.runs_dir, "--runs-dir", force=args.force) if args.runs_dir else None
-    rep = analyse(scenario, args.estimate, fmu_path=fmu_for(args), verify_delay=not args.no_verify_delay)
+    say = None if args.quiet else phase_printer("stability")
+    fmu = fmu_for(args)
+    rep = analyse(scenario, args.estimate, fmu_path=fmu, verify_delay=not args.no_verify_delay, progress=say)
     if not args.no_cross_check:
         if rep.stable:
-            nonlinear_cross_check(rep, args.cross_check_duration, out_dir=runs_dir)
+            nonlinear_cross_check(rep, args.cross_check_duration, out_dir=runs_dir, progress=say)
         else:
             rep.cross_check = {"ran": False, "why": "the linearised loop is unstable: the "
                                "margins are not defined"}
     files = write_plots(rep, plots) if plots else []
+    if say:
+        say("done")
     print(summary_text(rep))
     if args.json:
         write_json(args.json, rep.to_json())
