@@ -170,6 +170,16 @@ class MissingExtra(RuntimeError):
     """An optional dependency (the ``campaign`` extra: dask[distributed]) is not installed."""
 
 
+def require_dask() -> None:
+    """Raise MissingExtra, saying how to install it, when dask[distributed] is missing."""
+    try:
+        import dask  # noqa: F401
+        import distributed  # noqa: F401
+    except ImportError as exc:
+        raise MissingExtra(f"campaigns on Dask need dask[distributed] ({exc}): install the extra, "
+                           f"pip install 'helivs[campaign]', or run serially with --workers 0") from None
+
+
 def dask_results(tasks: list[RunTask], fmu_bytes: bytes, workers: int | None = None,
                  scheduler: str | None = None, retries: int = 2, fn: TaskFn = run_one,
                  info: Callable[[str], None] | None = None) -> Iterator[tuple[RunTask, dict]]:
@@ -185,12 +195,9 @@ def dask_results(tasks: list[RunTask], fmu_bytes: bytes, workers: int | None = N
     a dying worker takes down only the run it was running; on a LocalCluster every death is
     reported at once (``allowed-failures`` 0): the retry policy is this one, on any scheduler.
     """
-    try:
-        import dask
-        from distributed import Client, LocalCluster, as_completed
-    except ImportError as exc:
-        raise MissingExtra(f"campaigns on Dask need dask[distributed] ({exc}): install the extra, "
-                           f"pip install 'helivs[campaign]', or run serially with --workers 0") from None
+    require_dask()
+    import dask
+    from distributed import Client, LocalCluster, as_completed
 
     if not tasks:
         return
@@ -445,6 +452,8 @@ def run_campaign(spec: CampaignSpec, out_dir: str | Path, workers: int | None = 
     out = Path(out_dir)
     t0 = time.monotonic()
     spec.validate()
+    if workers != 0 or scheduler:
+        require_dask()
     fmu, data = fmu_bytes_of(fmu_path)
     try:
         fmi_version = fmi_version_of(fmu)

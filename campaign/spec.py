@@ -412,10 +412,33 @@ CAMPAIGN_SCHEMA: dict = {
 _VALIDATOR = StrictValidator(CAMPAIGN_SCHEMA)
 
 
+#: The shipped campaigns: package data (``campaign/specs/*.toml``; the repository's top-level
+#: ``campaigns/`` is a symbolic link to it).
+CAMPAIGN_DIR = Path(__file__).resolve().parent / "specs"
+
+
+def campaign_names() -> list[str]:
+    """The shipped campaigns' names (``robustness``, ``smoke``)."""
+    return sorted(p.stem for p in CAMPAIGN_DIR.glob("*.toml"))
+
+
+def resolve_campaign(spec: str | Path) -> Path:
+    """A campaign file path, or the name of a shipped campaign (``smoke`` -> campaign/specs/smoke.toml)."""
+    p = Path(spec)
+    candidate = CAMPAIGN_DIR / f"{spec}.toml"
+    if p.suffix != ".toml" and p.name == str(spec) and not p.exists() and candidate.is_file():
+        return candidate
+    if not p.exists() and p.suffix != ".toml":
+        raise CampaignError(f"no campaign file {str(spec)!r}: give a path to a .toml file or the name of a "
+                            f"shipped one: {', '.join(campaign_names())} (in {CAMPAIGN_DIR})")
+    return p
+
+
 def load_campaign(path: str | Path, runs: int | None = None, duration_s: float | None = None,
                   seed: int | None = None) -> CampaignSpec:
-    """Parse a campaign file; ``runs`` / ``duration_s`` / ``seed`` override the file's."""
-    p = Path(path)
+    """Parse a campaign file (or a shipped campaign by name); ``runs`` / ``duration_s`` / ``seed``
+    override the file's."""
+    p = resolve_campaign(path)
     try:
         doc = read_document(p)
     except ScenarioError as exc:

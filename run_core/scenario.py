@@ -31,7 +31,9 @@ from fmu_plant import PARAMETER_DEFAULTS
 from run_core import results
 from run_core.schema import problems_text, scenario_problems
 
-SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+#: The shipped scenarios: package data of run_core (``run_core/scenarios/*.toml``; the repository's
+#: top-level ``scenarios/`` is a symbolic link to it), so they are found by name from a wheel too.
+SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 _MATRIX_GAINS = {"K1", "K2", "K5", "K1_rate", "K2_rate"}
 
 
@@ -86,8 +88,8 @@ def resolve_path(spec: str | Path) -> Path:
         raise ScenarioError(f"{spec}: is a directory, not a scenario file")
     if p.exists():
         raise ScenarioError(f"{spec}: not a regular file")
-    raise ScenarioError(f"no scenario file {str(spec)!r}: give a path to a .toml file or one of "
-                        f"{', '.join(scenario_names())}")
+    raise ScenarioError(f"no scenario file {str(spec)!r}: give a path to a .toml file or the name of "
+                        f"a shipped one: {', '.join(scenario_names())} (in {SCENARIO_DIR})")
 
 
 def camera_from_params(params: dict[str, float] | None = None) -> Camera:

@@ -71,7 +71,7 @@ def add_parser(sub) -> None:
         description="Run a Monte-Carlo campaign of co-simulations (a base scenario, distributions over its\n"
                     "fields, several controller variants side by side) on a Dask LocalCluster or an existing\n"
                     "Dask scheduler; stream results to DIR/runs.csv and write DIR/report.md with figures.")
-    p.add_argument("campaign", help="campaign TOML file")
+    p.add_argument("campaign", help="campaign TOML file, or the name of a shipped one (robustness, smoke)")
     p.add_argument("--out", required=True, metavar="DIR", help="result folder (created)")
     where = p.add_mutually_exclusive_group()
     where.add_argument("--workers", type=int, metavar="N",

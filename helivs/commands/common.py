@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import time
@@ -17,7 +18,7 @@ from mavlink_bridge.link import KEY_ENV, Link, LinkConfig, load_key
 from mavlink_bridge.transport import open_transport
 
 #: Exit statuses of every ``helivs`` command (README.md "Exit status" and ``helivs --help``).
-EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_BUG, EXIT_SIGINT, EXIT_SIGTERM = 0, 1, 2, 70, 130, 143
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_BUG, EXIT_SIGINT, EXIT_PIPE, EXIT_SIGTERM = 0, 1, 2, 70, 130, 141, 143
 EXIT_CODES_TEXT = """\
 exit status (every command):
   0    done: the run completed (stability: stable and every cross-check agrees; campaign: every
@@ -31,6 +32,7 @@ exit status (every command):
   70   internal error: a bug in helivs (the traceback is printed: please report it)
   130  interrupted (SIGINT, Ctrl-C) / 143 terminated (SIGTERM): children ended, summary.json (and
        hil_report.json) written with reason "interrupted"
+  141  stdout closed early (e.g. `helivs campaign ... --dry-run | head`): output stopped quietly
 """
 
 
@@ -104,6 +106,9 @@ def run_command(name: str, func, args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         print(f"{nl}helivs {name}: interrupted", file=sys.stderr)
         return EXIT_SIGINT
+    except BrokenPipeError:                 # stdout closed early (`helivs ... | head`): stop quietly
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_PIPE
     except Exception as exc:  # noqa: BLE001 - sorted here: the user's error, or a bug
         if isinstance(exc, user_error_types()):
             print(f"{nl}helivs {name}: error: {one_line(exc)}", file=sys.stderr)

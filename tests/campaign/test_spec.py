@@ -111,7 +111,7 @@ def test_camera_rotation_fields_keep_a_rotation():
 
 
 def test_shipped_campaigns_load_and_build():
-    spec = load_campaign(REPO / "campaigns" / "robustness.toml")
+    spec = load_campaign("robustness")        # the shipped one, by name (package data)
     assert [v.name for v in spec.variants] == ["paper", "robust"]
     assert spec.cells == [{"estimate.magnitude": 0.3}, {"estimate.magnitude": 0.5}]
     assert spec.runs == 200 and spec.total_runs == 800
@@ -119,7 +119,7 @@ def test_shipped_campaigns_load_and_build():
     assert t.doc["run"]["duration_s"] == 60.0 and t.doc["estimate"]["error"] == "random"
     assert t.doc["estimate"]["magnitude"] == 0.5 and t.doc["controller"]["variant"] == "robust"
     spec.validate()
-    load_campaign(REPO / "campaigns" / "smoke.toml").validate()
+    load_campaign("smoke").validate()
 
 
 def test_wilson_interval():

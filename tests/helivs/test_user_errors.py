@@ -210,4 +210,15 @@ def test_the_exit_status_table_of_readme_and_help_agree():
         in_readme |= set(re.findall(r"\d+", cell))
     in_help = set(re.findall(r"(?m)^ {2}(\d+)(?:, (\d+))?", EXIT_CODES_TEXT))
     in_help = {c for pair in in_help for c in pair if c} | set(re.findall(r"/ (\d+) terminated", EXIT_CODES_TEXT))
-    assert in_readme == in_help == {"0", "1", "2", "3", "4", "70", "130", "143"}
+    assert in_readme == in_help == {"0", "1", "2", "3", "4", "70", "130", "141", "143"}
+
+
+def test_campaign_without_dask_says_how_to_get_it(tmp_path):
+    code = ("import sys; sys.modules['dask'] = sys.modules['distributed'] = None\n"
+            "from helivs.cli import main\n"
+            f"sys.exit(main(['campaign', 'smoke', '--workers', '1', '--out', {str(tmp_path / 'c')!r}, '-q']))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert "pip install 'helivs[campaign]'" in r.stderr and "--workers 0" in r.stderr
+    assert not (tmp_path / "c" / "campaign.json").exists()           # refused before anything was written
