@@ -26,7 +26,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import math
 import os
 import signal
 import termios
@@ -156,12 +155,7 @@ def run_hil(scenario, out_dir: str | Path, cfg: HilConfig | None = None, progres
     """
 
     cfg = cfg or HilConfig()
-    if cfg.link not in ("udp", "serial"):
-        raise HilError(f"--link {cfg.link!r}: udp or serial")
-    if not (cfg.speed > 0 and math.isfinite(cfg.speed)):
-        raise HilError(f"--speed {cfg.speed}: must be > 0")
-    if cfg.link == "serial" and not cfg.baud > 0:
-        raise HilError(f"--baud {cfg.baud}: must be > 0")
+    cfg.check(scenario.duration_s)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     for stale in list(out.glob("controller_stats*.json")) + list(out.glob("controller*.tlog")) + [out / "link.tlog"]:
@@ -170,8 +164,8 @@ def run_hil(scenario, out_dir: str | Path, cfg: HilConfig | None = None, progres
     warnings = []
     if bud["verdict"]:
         if not bud["fits"] and not cfg.allow_overload:
-            raise HilError(f"refusing to start: {bud['verdict']}\n{bud['table']}\n"
-                           f"(--allow-overload starts anyway: the queue, the latency and then the "
+            raise HilError(f"refusing to start: {bud['verdict']} (see the link budget table; "
+                           f"--allow-overload starts anyway: the queue, the latency and then the "
                            f"failsafe will show what happens)")
         warnings.append(bud["verdict"])
         log.warning("%s", bud["verdict"])
@@ -200,6 +194,7 @@ def run_hil(scenario, out_dir: str | Path, cfg: HilConfig | None = None, progres
     faults = _FaultThread(cfg.faults, peers, cfg.speed, hil_events, origin=lambda: holder["node"].loop_start)
     peer_results: list[dict] = []
     wall0 = time.perf_counter()
+    interrupted: KeyboardInterrupt | None = None
     try:
         with Link(imp, LinkConfig(*VEHICLE_IDS, cfg.signing_key, tlog=out / "link.tlog")) as link:
             peers.start()
@@ -225,7 +220,11 @@ def run_hil(scenario, out_dir: str | Path, cfg: HilConfig | None = None, progres
                 return {"transport": f"hil-{cfg.link}", "controller_exit_code": last.get("controller_exit_code"),
                         "controller_message": last.get("controller_message")}
             node.extra_at_end = at_end
-            summary = node.run(scenario, out, progress=progress, fmu_path=cfg.fmu_path)
+            try:
+                summary = node.run(scenario, out, progress=progress, fmu_path=cfg.fmu_path)
+            except KeyboardInterrupt as exc:   # SIGINT/SIGTERM: the node wrote summary.json; report too
+                interrupted = exc
+                summary = json.loads((out / "summary.json").read_text())
     finally:
         faults.stop.set()
         if not peer_results:
@@ -240,6 +239,8 @@ def run_hil(scenario, out_dir: str | Path, cfg: HilConfig | None = None, progres
         plot_image_error(out, report)
     except Exception as exc:  # noqa: BLE001 - a plot must not lose the report
         log.error("hil_image_error.png not written: %r", exc)
+    if interrupted is not None:
+        raise interrupted
     return report
 
 

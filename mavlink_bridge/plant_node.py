@@ -58,7 +58,7 @@ from mavlink_bridge.onboard import FailsafeConfig, FailsafeEpisode, InverseDynam
 from mavlink_bridge.pacer import RealtimePacer
 from run_core.direct import divergence_reason, resolve_fmu, steps_per_second
 from run_core.results import RunRecorder
-from run_core.scenario import Scenario
+from run_core.scenario import Scenario, ScenarioError
 from run_core.stats import BoundedLog, Samples
 
 log = logging.getLogger("helivs.bridge")
@@ -322,8 +322,14 @@ class PlantNode:
 
     def handshake(self, outputs: dict) -> None:
         """Repeat the t = 0 state until its setpoint arrives (raises ControllerLost)."""
-        deadline = time.perf_counter() + self.cfg.startup_timeout_s
+        start = time.perf_counter()
+        deadline = start + self.cfg.startup_timeout_s
+        next_note = start + 5.0
         while time.perf_counter() < deadline:
+            if time.perf_counter() >= next_note:
+                log.info("waiting for the controller's first setpoint: %.0f s of at most %g s",
+                         time.perf_counter() - start, self.cfg.startup_timeout_s)
+                next_note += 5.0
             self.publish(outputs, 0.0, heartbeat=True)
             if self.wait_setpoint(0, 0.1) is not None:
                 return
@@ -343,7 +349,7 @@ class PlantNode:
         """
         for name in ("input_delay_s", "pixel_noise_px"):
             if getattr(scenario, name, 0.0):
-                raise ValueError(f"scenario.{name} is implemented by the direct transport only "
+                raise ScenarioError(f"run.{name} is implemented by the direct transport only "
                                  f"(over MAVLink use `helivs hil --impair` for link delay)")
         cfg, h = self.cfg, scenario.period_s
         self.h = h

@@ -3,13 +3,24 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from mavlink_bridge import dialect
+from mavlink_bridge.link import Link, LinkConfig, load_key
+from mavlink_bridge.transport import UdpTransport, open_transport
 from mavlink_bridge.plant_node import PlantNode, PlantNodeConfig
 from run_core.scenario import load_scenario
 
-from .common import add_fmi_option, add_link_options, fmu_for, id_pair, open_link, setup_logging
+from .common import (
+    add_fmi_option,
+    add_link_options,
+    add_out_options,
+    fmu_for,
+    id_pair,
+    out_dir_for,
+    setup_logging,
+)
 
 
 def add_parser(sub) -> None:
@@ -21,7 +32,7 @@ def add_parser(sub) -> None:
     p.add_argument("scenario", nargs="?", default=None, help="scenario TOML or name (default: paper)")
     p.add_argument("--connect", default="udpin:127.0.0.1:14560", metavar="URL",
                    help="udpin:HOST:PORT, udpout:HOST:PORT or serial:DEVICE:BAUD (default: %(default)s)")
-    p.add_argument("--out", default="runs/bridge", metavar="DIR", help="result folder (default: %(default)s)")
+    add_out_options(p, "bridge-<scenario>")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--controller-mode", choices=("torque", "rate"), default="torque",
                    help="setpoints accepted: THRUST_TORQUE_SETPOINT or SET_ATTITUDE_TARGET rates+thrust")
@@ -39,16 +50,36 @@ def add_parser(sub) -> None:
     p.set_defaults(func=_run)
 
 
+def _where(url: str, transport, scenario: str | None) -> str:
+    """Where the plant node listens (or sends), and the controller command that talks to it."""
+    scen = f" {scenario}" if scenario else ""
+    if isinstance(transport, UdpTransport) and transport.listen:
+        host, port = transport.address
+        return (f"listening on udpin:{host}:{port}; start the controller with: helivs controller{scen} "
+                f"--connect udpout:{'127.0.0.1' if host == '0.0.0.0' else host}:{port}")
+    if isinstance(transport, UdpTransport):
+        host, port = transport.peer
+        return (f"sending to udpout:{host}:{port}; start the controller with: helivs controller{scen} "
+                f"--connect udpin:{host}:{port}")
+    return f"on {url}; start the controller on the other end of the line"
+
+
 def _run(args: argparse.Namespace) -> int:
     setup_logging()
     scenario = load_scenario(args.scenario, duration_s=args.duration)
-    fmu = fmu_for(args)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    key = load_key(args.signing_key_file, args.signing_key_env)   # key and URL refused before --out is made
+    transport = open_transport(args.connect)
+    print(f"helivs bridge: {_where(args.connect, transport, args.scenario)}", file=sys.stderr, flush=True)
+    try:
+        out = out_dir_for(args, f"bridge-{scenario.name}")
+        fmu = fmu_for(args)
+    except BaseException:
+        transport.close()
+        raise
     cfg = PlantNodeConfig(mode=args.mode, controller_mode=args.controller_mode,
                           controller_ids=args.controller_ids,
                           setpoint_timeout_s=args.setpoint_timeout, startup_timeout_s=args.startup_timeout)
-    with open_link(args, out / "link.tlog") as link:
+    with Link(transport, LinkConfig(args.sysid, args.compid, key, tlog=out / "link.tlog")) as link:
         summary = PlantNode(link, cfg).run(scenario, out, fmu_path=fmu)
     print(json.dumps(summary, indent=2))
     return 1 if summary["diverged"] else 0

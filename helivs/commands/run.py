@@ -6,11 +6,19 @@ import json
 import sys
 from pathlib import Path
 
-from fmu_plant import BuildError, FMUError
+from fmu_plant import FMUError
 from mavlink_bridge.cosim import run_cosim
-from run_core.scenario import ScenarioError, load_scenario
+from run_core.scenario import load_scenario
 
-from .common import add_fmi_option, fmu_for, progress_line
+from .common import (
+    UsageError,
+    add_fmi_option,
+    add_out_options,
+    end_progress,
+    fmu_for,
+    out_dir_for,
+    progress_line,
+)
 
 DEFAULT_SCENARIO = "paper"
 
@@ -26,7 +34,7 @@ def add_parser(sub) -> None:
     r.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep", help="default: lockstep")
     r.add_argument("--controller-mode", choices=("torque", "rate"), default="torque",
                    help="thrust+torque setpoints (paper) or body rates+thrust (autopilot style)")
-    r.add_argument("--out", metavar="DIR", help="result folder (default: runs/<scenario name>)")
+    add_out_options(r, "<scenario>")
     r.add_argument("--duration", type=float, metavar="S", help="override the scenario duration, s")
     add_fmi_option(r)
     r.add_argument("-q", "--quiet", action="store_true", help="no progress line")
@@ -34,30 +42,21 @@ def add_parser(sub) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    try:
-        scenario = load_scenario(args.scenario, duration_s=args.duration)
-    except ScenarioError as exc:
-        print(f"helivs run: {exc}", file=sys.stderr)
-        return 2
+    """Exit 0 completed, 1 diverged; user errors raise (helivs.commands.common.run_command)."""
+    scenario = load_scenario(args.scenario, duration_s=args.duration)
     if args.transport == "direct" and args.controller_mode == "rate":
-        print("helivs run: rate mode needs the plant node's body-rate loop (an autopilot's job); "
-              "use a MAVLink transport (udp, serial, memory)", file=sys.stderr)
-        return 2
-    try:
-        fmu = fmu_for(args)
-    except BuildError as exc:
-        print(f"helivs run: {exc}", file=sys.stderr)
-        return 2
-    out = Path(args.out or f"runs/{scenario.name}")
+        raise UsageError("rate mode needs the plant node's body-rate loop (an autopilot's job); "
+                         "use a MAVLink transport (udp, serial, memory)")
+    out = out_dir_for(args, scenario.name)
+    fmu = fmu_for(args)
     progress = None if args.quiet else progress_line
     try:
         summary = run_cosim(scenario, out, transport=args.transport, mode=args.mode,
                             controller_mode=args.controller_mode, progress=progress, fmu_path=fmu)
     except FMUError as exc:
-        print(f"\nhelivs run: the plant refused the scenario: {exc} (summary in {out}/)", file=sys.stderr)
-        return 2
+        raise UsageError(f"the plant refused the scenario: {exc} (summary in {out}/)") from None
     if progress:
-        print(file=sys.stderr)
+        end_progress()
     print(json.dumps(summary, indent=2))
     print(f"results in {out}/", file=sys.stderr)
     return 1 if summary.get("diverged") else 0

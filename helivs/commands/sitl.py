@@ -3,13 +3,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
-from run_core.scenario import ScenarioError, load_scenario
-from sitl.runner import ARDUPILOT_ENV, PX4_ENV, SitlError, fly, resolve_binary
+from run_core.scenario import load_scenario
+from sitl.runner import ARDUPILOT_ENV, PX4_ENV, fly, resolve_binary
 
-from .common import setup_logging
+from .common import add_out_options, out_dir_for, setup_logging
 
 
 def add_parser(sub) -> None:
@@ -22,9 +21,11 @@ def add_parser(sub) -> None:
                                   f"(the binary: --binary or ${env}).")
         s.add_argument("scenario", nargs="?", default="paper", help="scenario TOML or name (default: paper)")
         s.add_argument("--binary", help=f"the SITL binary (default: ${env})")
-        s.add_argument("--out", help=f"result folder (default: runs/sitl-{name}-<scenario>)")
+        add_out_options(s, f"sitl-{name}-<scenario>")
         s.add_argument("--duration", type=float, help="vehicle-time seconds to fly after engagement")
-        s.add_argument("--speedup", type=float, default=1.0, help="SITL speed-up (default 1)")
+        s.add_argument("--speedup", type=float, default=1.0,
+                       help="vehicle seconds per wall second (ArduPilot: SITL's --speedup; PX4: our lockstep "
+                            "pacing, 0 = as fast as PX4 answers) (default 1)")
         s.add_argument("--camera-rate", type=float, default=50.0, help="image features and state streams, Hz")
         s.add_argument("--ready-timeout", type=float, default=180.0, help="vehicle s to wait for arming readiness")
         s.add_argument("--climb-timeout", type=float, default=120.0, help="vehicle s to wait for the climb")
@@ -43,19 +44,15 @@ def add_parser(sub) -> None:
 def _run(args: argparse.Namespace) -> int:
     """Exit 0 completed, 1 diverged, 2 could not fly (the reason on stderr)."""
     setup_logging()
-    try:
-        scenario = load_scenario(args.scenario, duration_s=args.duration)
-        env = ARDUPILOT_ENV if args.autopilot == "ardupilot" else PX4_ENV
-        binary = resolve_binary(args.binary, env, "ArduPilot" if args.autopilot == "ardupilot" else "PX4")
-        out = Path(args.out or f"runs/sitl-{args.autopilot}-{scenario.name}")
-        extra = ({"defaults": Path(args.defaults) if args.defaults else None, "ideal_ahrs": args.ideal_ahrs}
-                 if args.autopilot == "ardupilot"
-                 else {"rootfs": Path(args.rootfs) if args.rootfs else None, "autostart": args.autostart})
-        summary = fly(args.autopilot, scenario, out, binary, camera_rate_hz=args.camera_rate,
-                      speedup=args.speedup, ready_timeout_s=args.ready_timeout,
-                      climb_timeout_s=args.climb_timeout, factory=args.factory, **extra)
-    except (SitlError, ScenarioError) as exc:
-        print(f"helivs sitl: error: {exc}", file=sys.stderr)
-        return 2
+    scenario = load_scenario(args.scenario, duration_s=args.duration)
+    env = ARDUPILOT_ENV if args.autopilot == "ardupilot" else PX4_ENV
+    binary = resolve_binary(args.binary, env, "ArduPilot" if args.autopilot == "ardupilot" else "PX4")
+    out = out_dir_for(args, f"sitl-{args.autopilot}-{scenario.name}")
+    extra = ({"defaults": Path(args.defaults) if args.defaults else None, "ideal_ahrs": args.ideal_ahrs}
+             if args.autopilot == "ardupilot"
+             else {"rootfs": Path(args.rootfs) if args.rootfs else None, "autostart": args.autostart})
+    summary = fly(args.autopilot, scenario, out, binary, camera_rate_hz=args.camera_rate,
+                  speedup=args.speedup, ready_timeout_s=args.ready_timeout,
+                  climb_timeout_s=args.climb_timeout, factory=args.factory, **extra)
     print(json.dumps(summary, indent=2, default=float))
     return 1 if summary.get("diverged") else 0
