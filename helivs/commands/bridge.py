@@ -4,7 +4,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 
 from mavlink_bridge import dialect
 from mavlink_bridge.link import Link, LinkConfig, load_key
