@@ -11,6 +11,7 @@ from helivs.commands import (
     build_fmu,
     campaign,
     controller,
+    dialect,
     hil,
     run,
     sitl,
@@ -19,7 +20,7 @@ from helivs.commands import (
 from helivs.commands.common import LOG_FORMAT
 
 #: the subcommands in the order ``helivs --help`` lists them
-COMMANDS = (run, build_fmu, bridge, controller, stability, hil, sitl, campaign)
+COMMANDS = (run, build_fmu, bridge, controller, stability, hil, sitl, campaign, dialect)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -87,6 +87,11 @@ class HilConfig:
     fmu_path : path or None
         The plant FMU (FMI 2.0 or 3.0) the rehearsal drives and the delay margin is computed
         from; None = ``fmu_plant.ensure_fmu()``.
+    mavlink_out : tuple of str
+        Observer URLs (``--mavlink-out``): telemetry and GCS requests outside the control link
+        (mavlink_bridge.observer); never on the impaired link.
+    mavlink_out_rate_hz : float
+        Their telemetry rate, Hz of wall clock.
     """
 
     link: str = "udp"
@@ -111,6 +116,8 @@ class HilConfig:
     grace_s: float = 5.0
     slip_after_s: float | None = 0.02
     fmu_path: str | None = None
+    mavlink_out: tuple[str, ...] = ()
+    mavlink_out_rate_hz: float = 10.0
 
 
 # --- link budget -----------------------------------------------------------------------------

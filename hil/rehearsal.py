@@ -42,6 +42,7 @@ from hil.report import build_report, plot_image_error
 from mavlink_bridge.cosim import CONTROLLER_IDS, VEHICLE_IDS, ControllerProcess
 from mavlink_bridge.link import Link, LinkConfig
 from mavlink_bridge.onboard import FailsafeConfig
+from mavlink_bridge.observer import Observer
 from mavlink_bridge.plant_node import PlantNode, PlantNodeConfig
 from mavlink_bridge.transport import FdTransport, UdpTransport
 from run_core.jsonio import write_json
@@ -200,10 +201,14 @@ def run_hil(scenario, out_dir: str | Path, cfg: HilConfig | None = None, progres
     faults = _FaultThread(cfg.faults, peers, cfg.speed, hil_events, origin=lambda: holder["node"].loop_start)
     peer_results: list[dict] = []
     wall0 = time.perf_counter()
+    observer = None
     try:
+        if cfg.mavlink_out:
+            observer = Observer(cfg.mavlink_out, cfg.mavlink_out_rate_hz, VEHICLE_IDS)
         with Link(imp, LinkConfig(*VEHICLE_IDS, cfg.signing_key, tlog=out / "link.tlog")) as link:
             peers.start()
             node = PlantNode(link, pcfg)
+            node.observer = observer
             holder["node"] = node
             node.peer_alive = peers.alive
             imp.sim_clock = lambda: node.t_now
@@ -228,6 +233,8 @@ def run_hil(scenario, out_dir: str | Path, cfg: HilConfig | None = None, progres
             summary = node.run(scenario, out, progress=progress, fmu_path=cfg.fmu_path)
     finally:
         faults.stop.set()
+        if observer is not None:
+            observer.close()
         if not peer_results:
             peers.stop(0.0)
         if slave_fd is not None:

@@ -161,14 +161,18 @@ def stamp_usec(t: float) -> int:
     return int(round(t * 1e6))
 
 
-def heartbeat(kind: str, active: bool = True) -> "mav.MAVLink_heartbeat_message":
+def heartbeat(kind: str, active: bool = True, status: int | None = None) -> "mav.MAVLink_heartbeat_message":
     """HEARTBEAT of the plant node (``kind='vehicle'``) or the controller (``'controller'``).
 
     The vehicle reports MAV_TYPE_HELICOPTER / MAV_AUTOPILOT_GENERIC in guided mode; the controller
     reports MAV_TYPE_ONBOARD_CONTROLLER / MAV_AUTOPILOT_INVALID (a companion computer).
-    ``active=False`` sends MAV_STATE_POWEROFF: the run is over.
+    ``active=False`` sends MAV_STATE_POWEROFF: the run is over. ``status`` (a MAV_STATE) overrides
+    the system status otherwise (the plant node: CRITICAL in the failsafe's hover-hold,
+    EMERGENCY in its descent).
     """
     state = mav.MAV_STATE_ACTIVE if active else mav.MAV_STATE_POWEROFF
+    if status is not None and active:
+        state = status
     if kind == "vehicle":
         return mav.MAVLink_heartbeat_message(
             mav.MAV_TYPE_HELICOPTER, mav.MAV_AUTOPILOT_GENERIC,

@@ -5,6 +5,8 @@ transport
   ``memory``  plant node here, controller node in a thread, MAVLink frames through memory queues.
   ``udp``     plant node here on 127.0.0.1 (a free port), controller in its own process
               (``python -m helivs.commands.controller``, i.e. ``helivs controller``) sending to it.
+  ``tcp``     as udp over TCP: the plant a server on 127.0.0.1 (a free port), the controller its
+              client (``tcp:127.0.0.1:PORT``).
   ``serial``  as udp over a pty pair: the plant holds the master, the controller opens the slave
               with pyserial (921600 bit/s, which a pty does not enforce).
 
@@ -32,8 +34,9 @@ from mavlink_bridge.controller_node import (
     ControllerNodeConfig,
 )
 from mavlink_bridge.link import KEY_ENV, Link, LinkConfig
+from mavlink_bridge.observer import DEFAULT_RATE_HZ, Observer
 from mavlink_bridge.plant_node import PlantNode, PlantNodeConfig
-from mavlink_bridge.transport import FdTransport, MemoryTransport, UdpTransport
+from mavlink_bridge.transport import FdTransport, MemoryTransport, TcpTransport, UdpTransport
 from run_core.direct import run_direct
 
 mav = codec.mav
@@ -133,7 +136,8 @@ def run_cosim(scenario, out_dir: str | Path, transport: str = "udp", mode: str =
               controller_mode: str = "torque", progress=None, signing_key: bytes | None = None,
               plant_cfg: PlantNodeConfig | None = None, grace_s: float = 5.0,
               controller_factory: str = "controller:make_controller", *, fmu_path: str | Path | None = None,
-              plots: bool = True, trajectory: bool = True) -> dict:
+              plots: bool = True, trajectory: bool = True, mavlink_out=(),
+              mavlink_out_rate_hz: float = DEFAULT_RATE_HZ) -> dict:
     """Run ``scenario`` with every process it needs; write results to ``out_dir``.
 
     Parameters
@@ -142,7 +146,7 @@ def run_cosim(scenario, out_dir: str | Path, transport: str = "udp", mode: str =
     out_dir : path
         Receives trajectory.csv, summary.json, plots (as the direct run) plus link.tlog and,
         for a controller process, controller.log.
-    transport : {"udp", "serial", "memory", "direct"}
+    transport : {"udp", "tcp", "serial", "memory", "direct"}
     mode : {"lockstep", "realtime"}
     controller_mode : {"torque", "rate"}
     progress : callable(t [s], image error [px]) or None
@@ -158,6 +162,11 @@ def run_cosim(scenario, out_dir: str | Path, transport: str = "udp", mode: str =
         "MODULE:FUNC" building the controller from a ControllerConfig (the controller library).
     fmu_path, plots, trajectory
         As in run_core.direct.run_direct (the FMU to run; write figures / trajectory.csv).
+    mavlink_out : sequence of str
+        Observer URLs (udpout:, udpin:, tcp:, tcpin:): telemetry for ground stations and their
+        requests answered, outside the control loop (:mod:`mavlink_bridge.observer`).
+    mavlink_out_rate_hz : float
+        Telemetry rate of the observer links, Hz of wall clock.
 
     Returns
     -------
@@ -165,6 +174,8 @@ def run_cosim(scenario, out_dir: str | Path, transport: str = "udp", mode: str =
         The summary written to ``out_dir/summary.json``.
     """
     if transport == "direct":
+        if mavlink_out:
+            raise ValueError("--mavlink-out needs a MAVLink transport (udp, serial, memory)")
         return run_direct(scenario, out_dir, progress=progress, fmu_path=fmu_path, plots=plots,
                           trajectory=trajectory)
     out = Path(out_dir)
@@ -180,15 +191,19 @@ def run_cosim(scenario, out_dir: str | Path, transport: str = "udp", mode: str =
     elif transport == "udp":
         ours = UdpTransport("127.0.0.1", 0, listen=True)
         url = "udpout:127.0.0.1:%d" % ours.address[1]
+    elif transport == "tcp":
+        ours = TcpTransport("127.0.0.1", 0, listen=True)
+        url = "tcp:127.0.0.1:%d" % ours.address[1]
     elif transport == "serial":
         master_fd, slave_fd = os.openpty()
         tty.setraw(slave_fd)            # no echo / line editing before the controller opens it
         ours = FdTransport(master_fd)
         url = f"serial:{os.ttyname(slave_fd)}:{SERIAL_BAUD}"
     else:
-        raise ValueError(f"unknown transport {transport!r} (udp|serial|memory|direct)")
-    peer = None
+        raise ValueError(f"unknown transport {transport!r} (udp|tcp|serial|memory|direct)")
+    peer = observer = None
     try:
+        observer = Observer(mavlink_out, mavlink_out_rate_hz, VEHICLE_IDS) if mavlink_out else None
         with Link(ours, plant_cfg_link) as link:
             if transport == "memory":
                 peer = ControllerThread(theirs, scenario, controller_mode, signing_key, controller_factory)
@@ -196,6 +211,7 @@ def run_cosim(scenario, out_dir: str | Path, transport: str = "udp", mode: str =
                 peer = ControllerProcess(url, scenario, controller_mode, signing_key, out / "controller.log",
                                           controller_factory)
             node = PlantNode(link, cfg)
+            node.observer = observer
             node.peer_alive = peer.alive
             node.extra_at_end = lambda: {"transport": transport, **peer.stop(grace_s)}
             return node.run(scenario, out, progress=progress, fmu_path=fmu_path, plots=plots,
@@ -203,5 +219,7 @@ def run_cosim(scenario, out_dir: str | Path, transport: str = "udp", mode: str =
     finally:
         if peer is not None:
             peer.stop(0.0)
+        if observer is not None:
+            observer.close()
         if slave_fd is not None:
             os.close(slave_fd)

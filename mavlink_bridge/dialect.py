@@ -11,6 +11,13 @@ is cached beside it (marshal, per interpreter cache tag, published the same way)
 
 Cache directory: ``$HELIVS_CACHE_DIR/mavlink`` if set, else ``$XDG_CACHE_HOME/helivs/mavlink``,
 else ``~/.cache/helivs/mavlink``.
+
+Stock tools (``mavlogdump.py``, ``mavloss.py``, MAVProxy) find a dialect the way pymavlink's
+``mavutil.set_dialect`` does: the module ``pymavlink.dialects.v20.<name>``, chosen by
+``--dialect NAME`` or ``$MAVLINK_DIALECT``, with ``$MAVLINK20`` set for the MAVLink 2 modules.
+:func:`install` (``helivs dialect --install``) writes the generated module there as
+``helivs.py`` (with its XML beside it, as pymavlink ships its own); :data:`ENV_ROUTE` is the
+environment that selects it.
 """
 from __future__ import annotations
 
@@ -121,6 +128,39 @@ def load() -> ModuleType:
         exec(_code(target), module.__dict__)  # noqa: S102 - our own generated, hash-named module
         _module = module
         return module
+
+
+#: the environment with which pymavlink's tools use the installed dialect
+ENV_ROUTE = {"MAVLINK20": "1", "MAVLINK_DIALECT": "helivs"}
+INSTALLED_NAME = "helivs"
+
+
+def install_dir() -> Path:
+    """Where pymavlink looks for MAVLink 2 dialect modules: ``<pymavlink>/dialects/v20``."""
+    return _PYMAVLINK_XML_DIR
+
+
+def install(target: str | Path | None = None) -> Path:
+    """Write the generated dialect as ``helivs.py`` (and ``helivs.xml``) into ``target``
+    (default :func:`install_dir`), atomically; returns the module's path. The module is the one
+    :func:`load` uses, byte for byte; only its name differs (pymavlink imports it as
+    ``pymavlink.dialects.v20.helivs``)."""
+    load()
+    directory = Path(target) if target is not None else install_dir()
+    source = Path(_module.__file__)
+    out = directory / f"{INSTALLED_NAME}.py"
+    for src, dst in ((source, out), (DIALECT_XML, directory / f"{INSTALLED_NAME}.xml")):
+        with tempfile.NamedTemporaryFile(dir=directory, prefix=".helivs-", delete=False) as tmp:
+            tmp.write(src.read_bytes())
+        os.replace(tmp.name, dst)
+    return out
+
+
+def installed() -> bool:
+    """True when :func:`install_dir` holds the module of the current dialect."""
+    load()
+    out = install_dir() / f"{INSTALLED_NAME}.py"
+    return out.exists() and out.read_bytes() == Path(_module.__file__).read_bytes()
 
 
 def clear_cache() -> None:

@@ -14,9 +14,11 @@ signing on ``unsigned``, ``bad_signature`` (HMAC), ``replay`` (timestamp not new
 last one of its stream), ``timestamp_too_old`` (a new stream more than 60 s behind our signing
 clock, pymavlink's rule), ``timestamp_too_new`` (more than ``signing_window_s`` ahead of our wall
 clock), and, once a node has named its peer (:meth:`expect_peer`), ``wrong_source`` (another
-system/component; HEARTBEATs of other ids are counted in :attr:`foreign_heartbeats` instead: a
-GCS or a router on the link is not an attack). The transport may add ``wrong_address``
-(:mod:`mavlink_bridge.transport`).
+system/component; HEARTBEATs of other ids are counted in :attr:`foreign_heartbeats` instead, and
+a ground station's requests (:data:`GCS_MESSAGES`: PARAM_*, COMMAND_*, PING, TIMESYNC, MISSION_*,
+REQUEST_DATA_STREAM, SYSTEM_TIME) from other ids in :attr:`gcs_messages`, by message name: a GCS
+or a router on the link is not an attack; neither is ever acted upon). The transport may add
+``wrong_address`` (:mod:`mavlink_bridge.transport`).
 
 Peer binding: a chunk that held at least one frame that passed every check above (so: parsed,
 from the expected ids and, with signing on, verified and fresh) confirms its source address to
@@ -54,6 +56,14 @@ _NEW_STREAM_LAG = 6000 * 1000     # pymavlink: a new stream may be at most 60 s 
 _HEARTBEAT = mav.MAVLINK_MSG_ID_HEARTBEAT
 _CRC_EXTRA = {mid: cls.crc_extra for mid, cls in mav.mavlink_map.items()}
 KEY_ENV = "HELIVS_MAVLINK_KEY"
+#: what a ground station sends: counted apart (``gcs_messages``) when it comes from other ids
+GCS_MESSAGES = frozenset(getattr(mav, "MAVLINK_MSG_ID_" + n) for n in (
+    "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET", "PARAM_EXT_REQUEST_LIST",
+    "PARAM_EXT_REQUEST_READ", "PARAM_EXT_SET", "COMMAND_LONG", "COMMAND_INT", "PING", "TIMESYNC",
+    "MISSION_REQUEST_LIST", "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK",
+    "REQUEST_DATA_STREAM", "SYSTEM_TIME", "MANUAL_CONTROL", "RC_CHANNELS_OVERRIDE",
+    "FILE_TRANSFER_PROTOCOL", "LOG_REQUEST_LIST", "SET_MODE"))
+_MSG_NAME = {mid: cls.msgname for mid, cls in mav.mavlink_map.items()}
 
 
 def load_key(path: str | os.PathLike | None = None, env: str | None = None) -> bytes | None:
@@ -155,13 +165,19 @@ class Link:
         self.frames_sent = 0
         self.frames_received = 0
         self.foreign_heartbeats = 0
+        #: ground-station messages from other ids than the peer's, by name (never acted upon)
+        self.gcs_messages: collections.Counter[str] = collections.Counter()
         #: (system, component) whose frames are accepted; None = any (set by the nodes)
         self.peer_ids: tuple[int, int] | None = None
         self._streams: dict[tuple[int, int, int], int] = {}   # signing stream -> last timestamp
-        self._rx = b""                      # stream transports: the start of a frame still arriving
+        #: stream transports: per source (a TCP connection; None for a pty or a serial port) the
+        #: start of a frame still arriving
+        self._rx: dict = {}
         self._confirm = getattr(transport, "confirm_source", None)
         if hasattr(transport, "on_reject"):
             transport.on_reject = self.reject
+        if hasattr(transport, "on_stream_closed"):
+            transport.on_stream_closed = lambda src: self._rx.pop(src, None)
 
     def __enter__(self) -> "Link":
         return self
@@ -223,7 +239,9 @@ class Link:
         stream = not self.transport.datagram
         if not isinstance(data, bytes):
             data = bytes(data)
-        buf = self._rx + data if stream and self._rx else data
+        src = getattr(self.transport, "source", None) if stream else None
+        head = self._rx.get(src) if stream else None
+        buf = head + data if head else data
         n, i = len(buf), 0
         out, logged, confirmed = [], [], False
         rej = self.rejections
@@ -252,6 +270,9 @@ class Link:
             if isinstance(m, str):
                 if m == "foreign_heartbeat":
                     self.foreign_heartbeats += 1
+                elif m == "gcs":
+                    self.gcs_messages[_MSG_NAME[frame[7] | (frame[8] << 8) | (frame[9] << 16)
+                                                if frame[0] == _V2 else frame[5]]] += 1
                 else:
                     rej[m] += 1
                 continue
@@ -259,7 +280,10 @@ class Link:
             confirmed = True
         rest = buf[i:]
         if stream:
-            self._rx = bytes(rest)          # < one frame (<= 280 bytes): a frame still arriving
+            if rest:
+                self._rx[src] = bytes(rest)     # < one frame (<= 280 bytes): a frame still arriving
+            else:
+                self._rx.pop(src, None)
         elif rest:
             rej["truncated"] += 1
         self.frames_received += len(logged)
@@ -295,7 +319,9 @@ class Link:
             if why is not None:
                 return why
         if self.peer_ids is not None and (src, comp) != self.peer_ids:
-            return "foreign_heartbeat" if mid == _HEARTBEAT else "wrong_source"
+            if mid == _HEARTBEAT:
+                return "foreign_heartbeat"
+            return "gcs" if mid in GCS_MESSAGES else "wrong_source"
         self.mav.verdict = bool(signed) and self._key is not None
         try:
             m = self.mav.decode(bytearray(frame))

@@ -1,8 +1,16 @@
 """The plant node (``helivs bridge``): the FMU behind a MAVLink link, as an emulated autopilot.
 
 Each control period k (t_k = k h) the node publishes ATTITUDE, LOCAL_POSITION_NED and
-IMAGE_FEATURES stamped t_k (and a HEARTBEAT once per simulated second), applies a setpoint as a
-zero-order hold over [t_k, t_k + h) and steps the FMU by h.
+IMAGE_FEATURES stamped t_k, applies a setpoint as a zero-order hold over [t_k, t_k + h) and steps
+the FMU by h.
+
+HEARTBEAT: once per second of **wall** time in every state (start-up, lockstep, real time, the
+failsafe, the final settle), in a chunk of its own, with ``system_status`` ACTIVE, CRITICAL during
+the failsafe's hover-hold and EMERGENCY during its descent (:meth:`PlantNode.tick`, called every
+step and between the slices of every wait). The controller ignores HEARTBEATs for control (only a
+POWEROFF ends it), so the wall-clock timer changes nothing in a lockstep trajectory. An optional
+:class:`mavlink_bridge.observer.Observer` (``node.observer``) is served from the same tick:
+telemetry and GCS requests on separate links, outside the control loop.
 
 - Start: the state of t = 0 is repeated every 0.1 s until the controller answers it (at most
   ``startup_timeout_s``); then the run starts, in either mode.
@@ -67,6 +75,7 @@ _SETPOINT_ID = {"torque": mav.MAVLINK_MSG_ID_THRUST_TORQUE_SETPOINT,
                 "rate": mav.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET}
 _MAX_MSG_ID = 1 << 24           # MAVLink 2 message ids are 24 bits
 _MAX_INTERVAL_US = 1e9          # SET_MESSAGE_INTERVAL: longer than 1000 s is not a rate
+_WAIT_SLICE_S = 0.02            # longest wait between two ticks (HEARTBEAT, observer), wall s
 
 
 @dataclass
@@ -186,6 +195,14 @@ class PlantNode:
         self._decay = 1.0
         #: simulation time of the step being executed, s (None before the loop starts)
         self.t_now: float | None = None
+        #: the newest FMU outputs (what the observer shows; None before the FMU runs)
+        self.y_now: dict | None = None
+        #: optional mavlink_bridge.observer.Observer, served from :meth:`tick`
+        self.observer = None
+        self._next_hb = 0.0                 # wall clock of the next control-link HEARTBEAT
+        self._last_hb: float | None = None
+        self.heartbeats_sent = 0
+        self.heartbeat_gap_max = 0.0        # longest wall time between two HEARTBEATs, s
 
     @property
     def foreign_heartbeats(self) -> int:
@@ -276,6 +293,27 @@ class PlantNode:
         self.link.send(mav.MAVLink_command_ack_message(m.command, result, 0, 0, m.get_srcSystem(),
                                                        m.get_srcComponent()))
 
+    # --- the wall-clock tick -------------------------------------------------------------
+    def system_status(self) -> int:
+        """MAV_STATE of the vehicle: ACTIVE; CRITICAL in the failsafe's hover-hold; EMERGENCY
+        in its descent."""
+        fs = self.failsafe
+        if fs is None:
+            return mav.MAV_STATE_ACTIVE
+        return mav.MAV_STATE_CRITICAL if fs.descent_t_s is None else mav.MAV_STATE_EMERGENCY
+
+    def tick(self) -> None:
+        """Wall-clock duties: the control link's 1 Hz HEARTBEAT, then the observer (if any)."""
+        now = time.perf_counter()
+        if now >= self._next_hb:
+            self.link.send(codec.heartbeat("vehicle", status=self.system_status()))
+            if self._last_hb is not None:
+                self.heartbeat_gap_max = max(self.heartbeat_gap_max, now - self._last_hb)
+            self._last_hb, self._next_hb = now, now + 1.0
+            self.heartbeats_sent += 1
+        if self.observer is not None:
+            self.observer.tick(now)
+
     # --- publishing ----------------------------------------------------------------------
     def publish(self, outputs: dict, t: float, heartbeat: bool) -> int:
         """Send the state of time t [s] (one chunk); returns its stamp [us]."""
@@ -317,14 +355,17 @@ class PlantNode:
             left = deadline - time.perf_counter()
             if left <= 0:
                 return None
-            self.service(left)
+            self.service(min(left, _WAIT_SLICE_S))
+            if stamp not in self.setpoints:
+                self.tick()
         return self.setpoints[stamp]
 
     def handshake(self, outputs: dict) -> None:
         """Repeat the t = 0 state until its setpoint arrives (raises ControllerLost)."""
         deadline = time.perf_counter() + self.cfg.startup_timeout_s
         while time.perf_counter() < deadline:
-            self.publish(outputs, 0.0, heartbeat=True)
+            self.tick()
+            self.publish(outputs, 0.0, heartbeat=False)
             if self.wait_setpoint(0, 0.1) is not None:
                 return
             if self.peer_alive is not None and not self.peer_alive():
@@ -356,6 +397,8 @@ class PlantNode:
         diverged, reason = False, "completed"
         wall0 = time.perf_counter()
         fmu, self._fmi_version = resolve_fmu(fmu_path)
+        if self.observer is not None:
+            self.observer.attach(self, {**PARAMETER_DEFAULTS, **scenario.plant_params})
         try:
             with Plant(fmu, scenario.plant_params) as plant:
                 diverged, reason = self._loop(plant, int(round(scenario.duration_s / h)), vehicle)
@@ -391,7 +434,7 @@ class PlantNode:
         """Steps 0..n_steps; returns (diverged, reason)."""
         cfg, h = self.cfg, self.h
         lockstep = cfg.mode == "lockstep"
-        y = plant.outputs()
+        y = self.y_now = plant.outputs()
         bad = divergence_reason(y)
         if bad is None:
             self.handshake(y)
@@ -407,8 +450,9 @@ class PlantNode:
             if not lockstep:
                 self._decay_disturbance(self.pacer.wait(t))
             self.t_now = t
+            self.tick()
             if not lockstep and (self.failsafe is None or self._recover) and k > 0:
-                self.publish(y, t, heartbeat=k % self._every == 0)
+                self.publish(y, t, heartbeat=False)
             sp = self._setpoint_or_failsafe(t, y)
             fs = self.failsafe
             if fs is not None and t - fs.t_fire_s >= cfg.failsafe.duration_s - 0.5 * h:
@@ -428,10 +472,10 @@ class PlantNode:
                 plant.do_step(h)
             except FMUError as exc:
                 return True, f"plant rejected the step: {exc}"
-            y = plant.outputs()
+            y = self.y_now = plant.outputs()
             bad = divergence_reason(y)
             if lockstep and self.failsafe is None and bad is None:
-                self.publish(y, t + h, heartbeat=(k + 1) % self._every == 0)
+                self.publish(y, t + h, heartbeat=False)
         return False, "completed"
 
     @property
@@ -501,7 +545,8 @@ class PlantNode:
         """Give the deferred row's diagnostics up to 1 s to arrive, then write it."""
         deadline = time.perf_counter() + 1.0
         while self._pending is not None and self.diag_seen and time.perf_counter() < deadline:
-            self.service(deadline - time.perf_counter())
+            self.service(min(deadline - time.perf_counter(), _WAIT_SLICE_S))
+            self.tick()
         self._flush()
 
     def _choose(self, stamp: int, t: float) -> codec.Setpoint | None:
@@ -545,6 +590,8 @@ class PlantNode:
                 self.link.send(codec.heartbeat("vehicle", active=False))
         except OSError:
             pass
+        if self.observer is not None:
+            self.observer.goodbye()
 
     def _truthful_end(self) -> tuple[bool, str]:
         """(diverged, reason) of a loop that reached its last step: a failsafe still being flown
@@ -571,6 +618,9 @@ class PlantNode:
             "rejected_messages": self.link.rejected, "rejections": dict(self.link.rejections),
             "frames_sent": self.link.frames_sent, "frames_received": self.link.frames_received,
             "stale_setpoints": self.stale, "foreign_heartbeats": self.foreign_heartbeats,
+            "gcs_messages": self.link.gcs_messages.total() + (self.observer.gcs_total if self.observer else 0),
+            "heartbeat": {"sent": self.heartbeats_sent, "gap_max_s": self.heartbeat_gap_max,
+                          "rule": "1 Hz of wall clock on every link, in every state"},
             "round_trip_us": ({"median": rt.median(), "p99": rt.percentile(99), "n": rt.n} if rt else None),
             "failsafe": self._failsafe_summary(),
         }
@@ -587,6 +637,11 @@ class PlantNode:
             extra["failsafe_episodes"] = [e.record() for e in self.episodes]
             if self.episodes.dropped:
                 extra["failsafe_episodes_dropped"] = self.episodes.dropped
+        if self.observer is not None:
+            extra["observer"] = self.observer.summary()
+            extra["gcs_messages_by_type"] = dict(self.observer.gcs_messages + self.link.gcs_messages)
+        elif self.link.gcs_messages:
+            extra["gcs_messages_by_type"] = dict(self.link.gcs_messages)
         if self.events:
             extra["events"] = list(self.events)
             if self.events.dropped:

@@ -1,12 +1,19 @@
-"""Byte transports for MAVLink frames: UDP, serial (pyserial; a pty or a real port), in-memory.
+"""Byte transports for MAVLink frames: UDP, TCP, serial (pyserial; a pty or a real port), in-memory.
 
 A transport moves opaque chunks of bytes; framing, signing and logging live in
 :mod:`mavlink_bridge.link`. ``datagram`` transports (UDP, memory) deliver chunks that each hold
-whole frames, so a parser may drop what is left of a chunk; stream transports (serial) do not.
+whole frames, so a parser may drop what is left of a chunk; stream transports (serial, TCP) do
+not (the link reassembles frames per source: :attr:`TcpTransport.source`).
 
 URLs (pymavlink spelling): ``udpin:HOST:PORT`` listens and answers its peer,
-``udpout:HOST:PORT`` sends to HOST:PORT, ``serial:DEVICE:BAUD`` (or ``DEVICE:BAUD``) opens a
-serial device. Every transport is a context manager; ``close`` is idempotent.
+``udpout:HOST:PORT`` sends to HOST:PORT, ``tcp:HOST:PORT`` connects to a TCP server,
+``tcpin:HOST:PORT`` is one (accepting connections), ``serial:DEVICE:BAUD`` (or ``DEVICE:BAUD``)
+opens a serial device. Every transport is a context manager; ``close`` is idempotent.
+
+TCP server peers follow the UDP rule: every accepted connection is read (at most
+:attr:`TcpTransport.max_connections`; the oldest unconfirmed one is closed for a newer one), but
+data is sent only on the connection the link confirmed (a valid frame from the expected ids came
+on it); a confirmed connection that closes unbinds, and the next confirmed one binds.
 
 Peers (UDP): a listening socket does not answer whoever sent the last datagram. It remembers the
 source of each datagram (:attr:`UdpTransport.source`) and answers an address only once the link
@@ -260,14 +267,180 @@ class MemoryTransport(_Closing):
         self.closed = True
 
 
-def open_transport(url: str) -> Transport:
-    """Open a transport from a URL (see module docstring)."""
+class TcpTransport(_Closing):
+    """MAVLink over TCP: a client (``listen=False``: connects to host:port) or a server
+    (``listen=True``: binds host:port, port 0 picks one, see :attr:`address`).
+
+    ``write_timeout_s``: None waits until a chunk is written whole (flow control, as a pty: a
+    lockstep run never loses a byte); a number gives up on a chunk not started within that long
+    (the peer's buffer full: counted in ``send_errors`` / ``dropped_bytes``; a chunk once started
+    is finished, so the stream stays framed). A client whose connection is lost does not
+    reconnect (``disconnects`` counts it); a server accepts new connections at any time.
+    """
+
+    datagram = False
+    max_connections = 8
+    connect_timeout_s = 5.0
+
+    def __init__(self, host: str, port: int, listen: bool, write_timeout_s: float | None = None):
+        self.listen = listen
+        self.write_timeout_s = write_timeout_s
+        self.conns: dict[tuple, socket.socket] = {}
+        self.peer: tuple | None = None
+        self.source: tuple | None = None
+        self.server: socket.socket | None = None
+        self.send_errors = self.dropped_bytes = self.disconnects = 0
+        self.peer_changes = 0
+        self.connections_accepted = 0
+        #: (source) -> None, set by the link: a connection is gone (its partial frame with it)
+        self.on_stream_closed = None
+        if listen:
+            self.server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            self.server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            bind_or_explain(self.server, host, port, "TCP", "the MAVLink link")
+            self.server.listen(self.max_connections)
+            self.server.setblocking(False)
+        else:
+            try:
+                sock = socket.create_connection((host, port), timeout=self.connect_timeout_s)
+            except OSError as exc:
+                raise OSError(exc.errno, f"cannot connect to TCP {host}:{port} ({exc.strerror or exc})") from None
+            self._add(sock)
+            self.peer = sock.getpeername()
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """The bound (host, port) of a server; the local address of a client."""
+        if self.server is not None:
+            return self.server.getsockname()
+        return next(iter(self.conns.values())).getsockname() if self.conns else ("", 0)
+
+    def _add(self, sock: socket.socket) -> None:
+        sock.setblocking(False)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.conns[sock.getpeername()] = sock
+
+    def _drop(self, addr: tuple) -> None:
+        sock = self.conns.pop(addr, None)
+        if sock is not None:
+            sock.close()
+            self.disconnects += 1
+        if addr == self.peer and self.listen:
+            self.peer = None
+        if self.on_stream_closed is not None:
+            self.on_stream_closed(addr)
+
+    def _accept(self) -> None:
+        if self.server is None:
+            return
+        while True:
+            try:
+                sock, _ = self.server.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            self.connections_accepted += 1
+            if len(self.conns) >= self.max_connections:      # make room: the oldest unconfirmed one
+                old = next((a for a in self.conns if a != self.peer), None)
+                if old is None:
+                    sock.close()
+                    continue
+                self._drop(old)
+            try:
+                self._add(sock)
+            except OSError:
+                sock.close()
+
+    def _read_any(self) -> bytes | None:
+        for addr in list(self.conns):
+            sock = self.conns[addr]
+            try:
+                data = sock.recv(65536, socket.MSG_DONTWAIT)
+            except (BlockingIOError, InterruptedError):
+                continue
+            except OSError:
+                self._drop(addr)
+                continue
+            if not data:
+                self._drop(addr)
+                continue
+            self.conns[addr] = self.conns.pop(addr)          # round robin: served last next time
+            self.source = addr
+            return data
+        return None
+
+    def recv(self, timeout: float) -> bytes | None:
+        """Bytes from one connection (:attr:`source` says which), or None within ``timeout`` s."""
+        self._accept()
+        data = self._read_any()
+        if data is not None or timeout <= 0:
+            return data
+        socks = list(self.conns.values()) + ([self.server] if self.server is not None else [])
+        if not socks:
+            time.sleep(timeout)
+            return None
+        if not select.select(socks, [], [], timeout)[0]:
+            return None
+        self._accept()
+        data = self._read_any()
+        return b"" if data is None else data
+
+    def confirm_source(self, addr: tuple | None = None) -> None:
+        """The bytes last returned (or from ``addr``) came from our peer: send on that connection."""
+        addr = self.source if addr is None else addr
+        if self.listen and addr is not None and addr != self.peer and addr in self.conns:
+            self.peer = addr
+            self.peer_changes += 1
+
+    def send(self, data: bytes) -> None:
+        """Write a chunk on the peer's connection (dropped while there is none)."""
+        sock = self.conns.get(self.peer) if self.peer is not None else None
+        if sock is None:
+            return
+        view = memoryview(data)
+        started = False
+        give_up = None if self.write_timeout_s is None else time.monotonic() + self.write_timeout_s
+        while view:
+            try:
+                n = sock.send(view, socket.MSG_DONTWAIT | getattr(socket, "MSG_NOSIGNAL", 0))
+                view, started = view[n:], True
+                continue
+            except (BlockingIOError, InterruptedError):
+                pass
+            except OSError:
+                self.send_errors += 1
+                self._drop(self.peer)
+                return
+            if not started and give_up is not None and time.monotonic() >= give_up:
+                self.send_errors += 1
+                self.dropped_bytes += len(view)
+                return
+            wait = 1.0 if give_up is None or started else max(give_up - time.monotonic(), 0.0)
+            select.select([], [sock], [], wait)
+
+    def close(self) -> None:
+        for addr in list(self.conns):
+            self.conns.pop(addr).close()
+        if self.server is not None:
+            self.server.close()
+            self.server = None
+
+
+def open_transport(url: str, write_timeout_s: float | None = None) -> Transport:
+    """Open a transport from a URL (see module docstring). ``write_timeout_s`` applies to TCP
+    (see :class:`TcpTransport`; the observer output uses 0: never wait for a slow GCS)."""
     scheme, _, rest = url.partition(":")
     if scheme in ("udpin", "udp", "udpout"):
         host, _, port = rest.rpartition(":")
         if not host or not port.isdigit():
             raise ValueError(f"bad UDP URL {url!r}: want udpin:HOST:PORT or udpout:HOST:PORT")
         return UdpTransport(host, int(port), listen=scheme != "udpout")
+    if scheme in ("tcp", "tcpin"):
+        host, _, port = rest.rpartition(":")
+        if not host or not port.isdigit():
+            raise ValueError(f"bad TCP URL {url!r}: want tcp:HOST:PORT or tcpin:HOST:PORT")
+        return TcpTransport(host, int(port), listen=scheme == "tcpin", write_timeout_s=write_timeout_s)
     if scheme == "serial":
         url = rest
     device, _, baud = url.rpartition(":")
@@ -275,4 +448,4 @@ def open_transport(url: str) -> Transport:
         if not baud.isdigit():
             raise ValueError(f"bad serial URL {url!r}: want serial:DEVICE:BAUD")
         return SerialTransport(device, int(baud))
-    raise ValueError(f"unknown transport URL {url!r} (udpin:, udpout:, serial:DEVICE:BAUD)")
+    raise ValueError(f"unknown transport URL {url!r} (udpin:, udpout:, tcp:, tcpin:, serial:DEVICE:BAUD)")

@@ -9,7 +9,16 @@ from mavlink_bridge import dialect
 from mavlink_bridge.plant_node import PlantNode, PlantNodeConfig
 from run_core.scenario import load_scenario
 
-from .common import add_fmi_option, add_link_options, fmu_for, id_pair, open_link, setup_logging
+from .common import (
+    add_fmi_option,
+    add_link_options,
+    add_observer_options,
+    fmu_for,
+    id_pair,
+    open_link,
+    open_observer,
+    setup_logging,
+)
 
 
 def add_parser(sub) -> None:
@@ -20,7 +29,8 @@ def add_parser(sub) -> None:
                     "summary.json, plots and link.tlog to --out.")
     p.add_argument("scenario", nargs="?", default=None, help="scenario TOML or name (default: paper)")
     p.add_argument("--connect", default="udpin:127.0.0.1:14560", metavar="URL",
-                   help="udpin:HOST:PORT, udpout:HOST:PORT or serial:DEVICE:BAUD (default: %(default)s)")
+                   help="udpin:HOST:PORT, udpout:HOST:PORT, tcpin:HOST:PORT, tcp:HOST:PORT or "
+                        "serial:DEVICE:BAUD (default: %(default)s)")
     p.add_argument("--out", default="runs/bridge", metavar="DIR", help="result folder (default: %(default)s)")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--controller-mode", choices=("torque", "rate"), default="torque",
@@ -36,6 +46,7 @@ def add_parser(sub) -> None:
                    help="longest wait for the controller's first setpoint (default: %(default)s)")
     add_fmi_option(p, "the plant node")
     add_link_options(p, sysid=1, compid=dialect.load().MAV_COMP_ID_AUTOPILOT1)
+    add_observer_options(p)
     p.set_defaults(func=_run)
 
 
@@ -48,7 +59,14 @@ def _run(args: argparse.Namespace) -> int:
     cfg = PlantNodeConfig(mode=args.mode, controller_mode=args.controller_mode,
                           controller_ids=args.controller_ids,
                           setpoint_timeout_s=args.setpoint_timeout, startup_timeout_s=args.startup_timeout)
-    with open_link(args, out / "link.tlog") as link:
-        summary = PlantNode(link, cfg).run(scenario, out, fmu_path=fmu)
+    observer = open_observer(args)
+    try:
+        with open_link(args, out / "link.tlog") as link:
+            node = PlantNode(link, cfg)
+            node.observer = observer
+            summary = node.run(scenario, out, fmu_path=fmu)
+    finally:
+        if observer is not None:
+            observer.close()
     print(json.dumps(summary, indent=2))
     return 1 if summary["diverged"] else 0

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from fmu_plant import ensure_fmu
 from mavlink_bridge.link import KEY_ENV, Link, LinkConfig, load_key
+from mavlink_bridge.observer import Observer
 from mavlink_bridge.transport import open_transport
 
 LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s: %(message)s"
@@ -45,6 +46,25 @@ def id_pair(text: str) -> tuple[int, int]:
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r}: write SYS,COMP (two integers)") from None
     return a, b
+
+
+def add_observer_options(p: argparse.ArgumentParser) -> None:
+    """Add --mavlink-out URL (repeatable) and --mavlink-out-rate HZ (the observer output)."""
+    p.add_argument("--mavlink-out", action="append", default=[], metavar="URL",
+                   help="observer output for ground stations (QGroundControl, MAVProxy, MAVSDK), outside "
+                        "the control loop: udpout:HOST:PORT, udpin:HOST:PORT, tcp:HOST:PORT or "
+                        "tcpin:HOST:PORT; repeatable; it can never command the vehicle (docs/mavlink.md)")
+    p.add_argument("--mavlink-out-rate", type=float, default=10.0, metavar="HZ",
+                   help="telemetry rate of --mavlink-out, Hz of wall clock (HEARTBEAT stays 1 Hz; "
+                        "default: %(default)s)")
+
+
+def open_observer(args: argparse.Namespace):
+    """The Observer of ``args.mavlink_out`` (None when there is none)."""
+    if not args.mavlink_out:
+        return None
+    return Observer(args.mavlink_out, args.mavlink_out_rate,
+                    (getattr(args, "sysid", 1), getattr(args, "compid", 1)))
 
 
 def add_link_options(p: argparse.ArgumentParser, sysid: int, compid: int) -> None:

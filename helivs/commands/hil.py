@@ -13,7 +13,14 @@ from hil.report import summary_text
 from mavlink_bridge.link import load_key
 from run_core.scenario import ScenarioError, load_scenario
 
-from .common import add_fmi_option, add_signing_options, fmu_for, progress_line, setup_logging
+from .common import (
+    add_fmi_option,
+    add_observer_options,
+    add_signing_options,
+    fmu_for,
+    progress_line,
+    setup_logging,
+)
 
 EXIT_OK, EXIT_DIVERGED, EXIT_USAGE = 0, 1, 2
 
@@ -91,6 +98,7 @@ exit status: 0 completed, 1 diverged or ended in the failsafe, 2 refused (option
     p.add_argument("--budget-only", action="store_true", help="print the link budget and exit")
     add_fmi_option(p, "the rehearsal (and the auto delay margin)")
     add_signing_options(p)
+    add_observer_options(p)
     p.add_argument("-q", "--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=_run)
 
@@ -118,7 +126,8 @@ def config_from_args(args: argparse.Namespace) -> HilConfig:
                      max_gap_s="timeout" if args.max_gap is None else (args.max_gap or None),
                      silence_timeout_s=args.silence_timeout, allow_overload=args.allow_overload,
                      slip_after_s=args.slip_after or None,
-                     delay_margin_s=dm, diagnostics=not args.no_diagnostics)
+                     delay_margin_s=dm, diagnostics=not args.no_diagnostics,
+                     mavlink_out=tuple(args.mavlink_out), mavlink_out_rate_hz=args.mavlink_out_rate)
 
 
 def _run(args: argparse.Namespace) -> int:

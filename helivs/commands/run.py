@@ -10,7 +10,7 @@ from fmu_plant import BuildError, FMUError
 from mavlink_bridge.cosim import run_cosim
 from run_core.scenario import ScenarioError, load_scenario
 
-from .common import add_fmi_option, fmu_for, progress_line
+from .common import add_fmi_option, add_observer_options, fmu_for, progress_line
 
 DEFAULT_SCENARIO = "paper"
 
@@ -20,7 +20,7 @@ def add_parser(sub) -> None:
                        description="Run SCENARIO (a TOML file or a name in scenarios/; default: paper). "
                                    "Writes summary.json, trajectory.csv and PNG figures to --out.")
     r.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO, help="scenario TOML or name (default: paper)")
-    r.add_argument("--transport", choices=("udp", "serial", "memory", "direct"), default="udp",
+    r.add_argument("--transport", choices=("udp", "tcp", "serial", "memory", "direct"), default="udp",
                    help="direct = one process, no MAVLink; others = controller in its own process (memory: "
                         "same process, MAVLink codec, for tests) (default: udp)")
     r.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep", help="default: lockstep")
@@ -29,6 +29,7 @@ def add_parser(sub) -> None:
     r.add_argument("--out", metavar="DIR", help="result folder (default: runs/<scenario name>)")
     r.add_argument("--duration", type=float, metavar="S", help="override the scenario duration, s")
     add_fmi_option(r)
+    add_observer_options(r)
     r.add_argument("-q", "--quiet", action="store_true", help="no progress line")
     r.set_defaults(func=_run)
 
@@ -43,6 +44,9 @@ def _run(args: argparse.Namespace) -> int:
         print("helivs run: rate mode needs the plant node's body-rate loop (an autopilot's job); "
               "use a MAVLink transport (udp, serial, memory)", file=sys.stderr)
         return 2
+    if args.transport == "direct" and args.mavlink_out:
+        print("helivs run: --mavlink-out needs a MAVLink transport (udp, tcp, serial, memory)", file=sys.stderr)
+        return 2
     try:
         fmu = fmu_for(args)
     except BuildError as exc:
@@ -52,7 +56,8 @@ def _run(args: argparse.Namespace) -> int:
     progress = None if args.quiet else progress_line
     try:
         summary = run_cosim(scenario, out, transport=args.transport, mode=args.mode,
-                            controller_mode=args.controller_mode, progress=progress, fmu_path=fmu)
+                            controller_mode=args.controller_mode, progress=progress, fmu_path=fmu,
+                            mavlink_out=args.mavlink_out, mavlink_out_rate_hz=args.mavlink_out_rate)
     except FMUError as exc:
         print(f"\nhelivs run: the plant refused the scenario: {exc} (summary in {out}/)", file=sys.stderr)
         return 2

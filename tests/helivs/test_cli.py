@@ -11,7 +11,7 @@ COMMANDS = sorted(build_parser()._subparsers._group_actions[0].choices)
 
 def test_the_subcommands_are_all_there():
     assert COMMANDS == sorted(["run", "build-fmu", "fmu-docs", "bridge", "controller", "stability", "hil",
-                               "sitl", "campaign"])
+                               "sitl", "campaign", "dialect"])
 
 
 @pytest.mark.parametrize("command", COMMANDS)
