@@ -106,6 +106,24 @@ def test_heartbeat_is_1hz_of_wall_time_with_the_failsafe_in_its_status(tmp_path)
     assert s["heartbeat"]["sent"] == len(beats) and s["heartbeat"]["gap_max_s"] < 1.3
 
 
+def test_lockstep_failsafe_keeps_the_heartbeat_going(tmp_path):
+    """Lockstep: the controller falls silent at 0.3 s; the plant waits 1 s (wall) for it, then flies
+    the failsafe as fast as it can: HEARTBEATs keep coming through the wait and the descent."""
+    ours, theirs = MemoryTransport.pair()
+    scenario = load_scenario("hil", duration_s=6.0)
+    peer = _QuittingController(theirs, 0.3, scenario)
+    peer.start()
+    cfg = PlantNodeConfig(mode="lockstep", setpoint_timeout_s=2.5, failsafe=FailsafeConfig(hold_s=1.5, duration_s=3.0))
+    with Link(ours, LinkConfig(*VEHICLE)) as link:
+        s = PlantNode(link, cfg).run(scenario, tmp_path, plots=False)
+    peer.join(5.0)
+    peer.stop.set()
+    assert s["diverged"] and "failsafe" in s["reason"]
+    beats = [w for w, st in peer.heartbeats if st != mav.MAV_STATE_POWEROFF]
+    assert len(beats) >= 3 and s["heartbeat"]["gap_max_s"] < 1.3          # 2.5 s of waiting: 1 Hz throughout
+    assert all(0.9 < b - a < 1.3 for a, b in zip(beats, beats[1:]))
+
+
 # --- GCS traffic on the control link is counted apart --------------------------------------------
 def test_gcs_messages_on_the_control_link_are_counted_apart_from_rejections():
     a, b = MemoryTransport.pair()
@@ -458,3 +476,8 @@ def test_dialect_install_lets_mavlogdump_decode_our_messages(tmp_path):
     out = r.stdout
     assert "IMAGE_FEATURES {" in out and "THRUST_TORQUE_SETPOINT {" in out and "IBVS_DIAGNOSTICS {" in out
     assert "UNKNOWN_44" not in out and "BAD_DATA" not in out
+    if (BIN / "mavloss.py").exists():
+        r = subprocess.run([sys.executable, str(BIN / "mavloss.py"), "--dialect", "helivs", str(run / "link.tlog")],
+                           env=env, capture_output=True, text=True, timeout=120)
+        total = [ln for ln in r.stdout.splitlines() if ln.startswith("Total:")]
+        assert r.returncode == 0 and total and total[0].endswith(" 0 lost 0.0%"), r.stdout + r.stderr
