@@ -4,6 +4,7 @@ MAVProxy attached to it during a lockstep run, the TCP transport, GCS traffic co
 dialect installed where pymavlink's tools find it."""
 from __future__ import annotations
 
+import json
 import os
 import queue
 import shutil
@@ -29,6 +30,7 @@ from .attacker import frames, setpoint
 mav = codec.mav
 BIN = Path(sys.executable).parent
 DURATION = 4.0
+GCS_DURATION = 10.0             # runs that MAVSDK / MAVProxy watch: up to 7 s of wall time held back
 CTRL, VEHICLE, GCS = (1, 191), (1, 1), (255, 190)
 
 
@@ -38,9 +40,10 @@ def free_port(kind=socket.SOCK_DGRAM) -> int:
         return s.getsockname()[1]
 
 
-def slowed(done: threading.Event, per_second_s: float = 0.25, cap_s: float = 40.0):
-    """A progress callback that holds a lockstep run back (per simulated second) until ``done``:
-    wall time for a GCS to look, with no effect on the trajectory."""
+def slowed(done: threading.Event, per_second_s: float = 0.7, cap_s: float = 40.0):
+    """A progress callback that holds a lockstep run back (``per_second_s`` of wall time per
+    simulated second, less than a HEARTBEAT period) until ``done``: wall time for a GCS to look,
+    with no effect on the trajectory."""
     start = time.monotonic()
 
     def progress(_t, _err):
@@ -294,7 +297,7 @@ def test_pymavlink_gcs_gets_an_answer_to_everything_and_the_trajectory_is_unchan
     obs = s["observer"]
     assert s["gcs_messages"] == obs["gcs_messages"] >= 2 * (7 + len(COMMANDS))
     assert obs["by_type"]["THRUST_TORQUE_SETPOINT"] == 2 and "wrong_source" not in s["rejections"]
-    assert s["heartbeat"]["gap_max_s"] < 1.5
+    assert s["heartbeat"]["gap_max_s"] < 2.0
     assert (tmp_path / "trajectory.csv").read_bytes() == reference       # the observer changed nothing
 
 
@@ -348,8 +351,8 @@ def test_mavsdk_discovers_the_vehicle_and_reads_everything(tmp_path):
     assert drone.add_any_connection(f"udpin://127.0.0.1:{port}") == mavsdk.ConnectionResult.SUCCESS
     done, result = threading.Event(), {}
     run = threading.Thread(target=lambda: result.update(s=run_cosim(
-        load_scenario("paper", duration_s=DURATION), tmp_path, transport="udp", plots=False,
-        mavlink_out=[f"udpout:127.0.0.1:{port}"], progress=slowed(done, 0.5))))
+        load_scenario("paper", duration_s=GCS_DURATION), tmp_path, transport="udp", plots=False,
+        mavlink_out=[f"udpout:127.0.0.1:{port}"], progress=slowed(done))))
     run.start()
     try:
         system = drone.first_autopilot(20.0)
@@ -390,7 +393,7 @@ def test_mavsdk_discovers_the_vehicle_and_reads_everything(tmp_path):
     assert abs(got["quaternion"].w) > 0.9 and tel.in_air()
     assert all(connected), "MAVSDK dropped the vehicle (heartbeat timeout)"
     s = result["s"]
-    assert s["reason"] == "completed" and s["heartbeat"]["gap_max_s"] < 2.0
+    assert s["reason"] == "completed" and s["heartbeat"]["gap_max_s"] < 2.5
     assert s["observer"]["by_type"].get("HEARTBEAT", 0) >= 1
 
 
@@ -410,8 +413,8 @@ def test_mavproxy_on_the_observer_port_fetches_every_parameter(tmp_path):
     threading.Thread(target=lambda: [lines.put(ln) for ln in proxy.stdout], daemon=True).start()
     done, result = threading.Event(), {}
     run = threading.Thread(target=lambda: result.update(s=run_cosim(
-        load_scenario("paper", duration_s=DURATION), tmp_path / "run", transport="udp", plots=False,
-        mavlink_out=[f"udpout:127.0.0.1:{port}"], progress=slowed(done, 0.5))))
+        load_scenario("paper", duration_s=GCS_DURATION), tmp_path / "run", transport="udp", plots=False,
+        mavlink_out=[f"udpout:127.0.0.1:{port}"], progress=slowed(done))))
     seen = []
     try:
         run.start()
@@ -481,3 +484,44 @@ def test_dialect_install_lets_mavlogdump_decode_our_messages(tmp_path):
                            env=env, capture_output=True, text=True, timeout=120)
         total = [ln for ln in r.stdout.splitlines() if ln.startswith("Total:")]
         assert r.returncode == 0 and total and total[0].endswith(" 0 lost 0.0%"), r.stdout + r.stderr
+
+
+# --- the option on every command, and a real-time rehearsal with an observer ----------------------
+def test_every_plant_command_takes_mavlink_out():
+    from helivs.cli import build_parser
+    from helivs.commands.hil import config_from_args
+    urls = ["--mavlink-out", "udpout:127.0.0.1:14550", "--mavlink-out", "tcpin:0.0.0.0:5760", "--mavlink-out-rate", "4"]
+    p = build_parser()
+    for cmd in ("run", "bridge", "hil"):
+        args = p.parse_args([cmd, *urls])
+        assert args.mavlink_out == ["udpout:127.0.0.1:14550", "tcpin:0.0.0.0:5760"] and args.mavlink_out_rate == 4.0
+    cfg = config_from_args(p.parse_args(["hil", *urls]))
+    assert cfg.mavlink_out == ("udpout:127.0.0.1:14550", "tcpin:0.0.0.0:5760") and cfg.mavlink_out_rate_hz == 4.0
+
+
+def test_hil_rehearsal_streams_to_the_observer(tmp_path):
+    from pymavlink import mavutil
+
+    from hil.config import HilConfig
+    from hil.rehearsal import run_hil
+    port = free_port()
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=GCS[0], source_component=GCS[1])
+    seen: dict = {}
+
+    def listen():
+        while "POWEROFF" not in seen:
+            m = gcs.recv_match(blocking=True, timeout=5)
+            if m is None:
+                return
+            seen[m.get_type()] = seen.get(m.get_type(), 0) + 1
+            if m.get_type() == "HEARTBEAT" and m.system_status == mav.MAV_STATE_POWEROFF:
+                seen["POWEROFF"] = 1
+    th = threading.Thread(target=listen, daemon=True)
+    th.start()
+    report = run_hil(load_scenario("hil", duration_s=1.5), tmp_path,
+                     HilConfig(delay_margin_s=None, mavlink_out=(f"udpout:127.0.0.1:{port}",), mavlink_out_rate_hz=20))
+    th.join(10)
+    gcs.close()
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert not report["result"]["diverged"] and summary["observer"]["frames_sent"] > 0
+    assert seen.get("HEARTBEAT", 0) >= 2 and seen.get("ATTITUDE", 0) >= 15 and seen.get("POWEROFF") == 1, seen
