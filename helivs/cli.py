@@ -14,6 +14,7 @@ from helivs.commands import (
     build_fmu,
     campaign,
     controller,
+    dialect,
     hil,
     run,
     sitl,
@@ -22,7 +23,7 @@ from helivs.commands import (
 from helivs.commands.common import EXIT_CODES_TEXT, LOG_FORMAT, run_command
 
 #: the subcommands in the order ``helivs --help`` lists them
-COMMANDS = (run, build_fmu, bridge, controller, stability, hil, sitl, campaign)
+COMMANDS = (run, build_fmu, bridge, controller, stability, hil, sitl, campaign, dialect)
 
 
 def build_parser() -> argparse.ArgumentParser:

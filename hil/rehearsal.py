@@ -41,6 +41,7 @@ from hil.report import build_report, plot_image_error
 from mavlink_bridge.cosim import CONTROLLER_IDS, VEHICLE_IDS, ControllerProcess
 from mavlink_bridge.link import Link, LinkConfig
 from mavlink_bridge.onboard import FailsafeConfig
+from mavlink_bridge.observer import Observer
 from mavlink_bridge.plant_node import PlantNode, PlantNodeConfig
 from mavlink_bridge.transport import FdTransport, UdpTransport
 from run_core.jsonio import write_json
@@ -195,10 +196,14 @@ def run_hil(scenario, out_dir: str | Path, cfg: HilConfig | None = None, progres
     peer_results: list[dict] = []
     wall0 = time.perf_counter()
     interrupted: KeyboardInterrupt | None = None
+    observer = None
     try:
+        if cfg.mavlink_out:
+            observer = Observer(cfg.mavlink_out, cfg.mavlink_out_rate_hz, VEHICLE_IDS)
         with Link(imp, LinkConfig(*VEHICLE_IDS, cfg.signing_key, tlog=out / "link.tlog")) as link:
             peers.start()
             node = PlantNode(link, pcfg)
+            node.observer = observer
             holder["node"] = node
             node.peer_alive = peers.alive
             imp.sim_clock = lambda: node.t_now
@@ -227,6 +232,8 @@ def run_hil(scenario, out_dir: str | Path, cfg: HilConfig | None = None, progres
                 summary = json.loads((out / "summary.json").read_text())
     finally:
         faults.stop.set()
+        if observer is not None:
+            observer.close()
         if not peer_results:
             peers.stop(0.0)
         if slave_fd is not None:

@@ -14,9 +14,11 @@ from run_core.scenario import load_scenario
 from .common import (
     add_fmi_option,
     add_link_options,
+    add_observer_options,
     add_out_options,
     fmu_for,
     id_pair,
+    open_observer,
     out_dir_for,
     setup_logging,
 )
@@ -30,7 +32,8 @@ def add_parser(sub) -> None:
                     "summary.json, plots and link.tlog to --out.")
     p.add_argument("scenario", nargs="?", default=None, help="scenario TOML or name (default: paper)")
     p.add_argument("--connect", default="udpin:127.0.0.1:14560", metavar="URL",
-                   help="udpin:HOST:PORT, udpout:HOST:PORT or serial:DEVICE:BAUD (default: %(default)s)")
+                   help="udpin:HOST:PORT, udpout:HOST:PORT, tcpin:HOST:PORT, tcp:HOST:PORT or "
+                        "serial:DEVICE:BAUD (default: %(default)s)")
     add_out_options(p, "bridge-<scenario>")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--controller-mode", choices=("torque", "rate"), default="torque",
@@ -46,6 +49,7 @@ def add_parser(sub) -> None:
                    help="longest wait for the controller's first setpoint (default: %(default)s)")
     add_fmi_option(p, "the plant node")
     add_link_options(p, sysid=1, compid=dialect.load().MAV_COMP_ID_AUTOPILOT1)
+    add_observer_options(p)
     p.set_defaults(func=_run)
 
 
@@ -78,7 +82,14 @@ def _run(args: argparse.Namespace) -> int:
     cfg = PlantNodeConfig(mode=args.mode, controller_mode=args.controller_mode,
                           controller_ids=args.controller_ids,
                           setpoint_timeout_s=args.setpoint_timeout, startup_timeout_s=args.startup_timeout)
-    with Link(transport, LinkConfig(args.sysid, args.compid, key, tlog=out / "link.tlog")) as link:
-        summary = PlantNode(link, cfg).run(scenario, out, fmu_path=fmu)
+    observer = open_observer(args)
+    try:
+        with Link(transport, LinkConfig(args.sysid, args.compid, key, tlog=out / "link.tlog")) as link:
+            node = PlantNode(link, cfg)
+            node.observer = observer
+            summary = node.run(scenario, out, fmu_path=fmu)
+    finally:
+        if observer is not None:
+            observer.close()
     print(json.dumps(summary, indent=2))
     return 1 if summary["diverged"] else 0

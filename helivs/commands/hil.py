@@ -13,6 +13,7 @@ from run_core.scenario import load_scenario
 
 from .common import (
     add_fmi_option,
+    add_observer_options,
     add_out_options,
     add_signing_options,
     end_progress,
@@ -99,6 +100,7 @@ options, link budget).""")
     p.add_argument("--budget-only", action="store_true", help="print the link budget and exit")
     add_fmi_option(p, "the rehearsal (and the auto delay margin)")
     add_signing_options(p)
+    add_observer_options(p)
     p.add_argument("-q", "--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=_run)
 
@@ -126,7 +128,8 @@ def config_from_args(args: argparse.Namespace) -> HilConfig:
                      max_gap_s="timeout" if args.max_gap is None else (args.max_gap or None),
                      silence_timeout_s=args.silence_timeout, allow_overload=args.allow_overload,
                      slip_after_s=args.slip_after or None,
-                     delay_margin_s=dm, diagnostics=not args.no_diagnostics)
+                     delay_margin_s=dm, diagnostics=not args.no_diagnostics,
+                     mavlink_out=tuple(args.mavlink_out), mavlink_out_rate_hz=args.mavlink_out_rate)
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -12,6 +12,7 @@ from run_core.scenario import load_scenario
 from .common import (
     UsageError,
     add_fmi_option,
+    add_observer_options,
     add_out_options,
     end_progress,
     fmu_for,
@@ -27,7 +28,7 @@ def add_parser(sub) -> None:
                        description="Run SCENARIO (a TOML file or a name in scenarios/; default: paper). "
                                    "Writes summary.json, trajectory.csv and PNG figures to --out.")
     r.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO, help="scenario TOML or name (default: paper)")
-    r.add_argument("--transport", choices=("udp", "serial", "memory", "direct"), default="udp",
+    r.add_argument("--transport", choices=("udp", "tcp", "serial", "memory", "direct"), default="udp",
                    help="direct = one process, no MAVLink; others = controller in its own process (memory: "
                         "same process, MAVLink codec, for tests) (default: udp)")
     r.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep", help="default: lockstep")
@@ -36,6 +37,7 @@ def add_parser(sub) -> None:
     add_out_options(r, "<scenario>")
     r.add_argument("--duration", type=float, metavar="S", help="override the scenario duration, s")
     add_fmi_option(r)
+    add_observer_options(r)
     r.add_argument("-q", "--quiet", action="store_true", help="no progress line")
     r.set_defaults(func=_run)
 
@@ -46,12 +48,15 @@ def _run(args: argparse.Namespace) -> int:
     if args.transport == "direct" and args.controller_mode == "rate":
         raise UsageError("rate mode needs the plant node's body-rate loop (an autopilot's job); "
                          "use a MAVLink transport (udp, serial, memory)")
+    if args.transport == "direct" and args.mavlink_out:
+        raise UsageError("--mavlink-out needs a MAVLink transport (udp, tcp, serial, memory)")
     out = out_dir_for(args, scenario.name)
     fmu = fmu_for(args)
     progress = None if args.quiet else progress_line
     try:
         summary = run_cosim(scenario, out, transport=args.transport, mode=args.mode,
-                            controller_mode=args.controller_mode, progress=progress, fmu_path=fmu)
+                            controller_mode=args.controller_mode, progress=progress, fmu_path=fmu,
+                            mavlink_out=args.mavlink_out, mavlink_out_rate_hz=args.mavlink_out_rate)
     except FMUError as exc:
         raise UsageError(f"the plant refused the scenario: {exc} (summary in {out}/)") from None
     if progress:
