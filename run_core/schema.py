@@ -103,6 +103,7 @@ SCENARIO_SCHEMA: dict = {
         "robust": _table({
             "k_img": NON_NEGATIVE, "v_max": POSITIVE, "filter_w": POSITIVE,
             "derotate": {"type": "boolean"}, "adapt": {"type": "boolean"},
+            "image_integral_s": NON_NEGATIVE, "derotate_track_s": NON_NEGATIVE, "bias_gate_px": POSITIVE,
         }, "controller.config.RobustOptions"),
         "estimate": _table({
             "error": {"enum": list(ESTIMATE_KINDS)},

@@ -123,7 +123,7 @@ def keys(tmp_path):
 @pytest.mark.parametrize("command", ["bridge", "controller", "hil"])
 def test_every_bad_key_file(capfd, tmp_path, keys, command, key, says):
     extra = ["--out", str(tmp_path / "o")] if command != "controller" else []
-    fails_cleanly(capfd, [command, "--signing-key-file", str(keys / key), *extra], f"signing key file")
+    fails_cleanly(capfd, [command, "--signing-key-file", str(keys / key), *extra], "signing key file")
     fails_cleanly(capfd, [command, "--signing-key-file", str(keys / key), *extra], says)
 
 
