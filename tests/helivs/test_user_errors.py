@@ -79,7 +79,7 @@ def test_bad_values_on_the_command_line(capfd, tmp_path):
 # --- --connect, ports ---------------------------------------------------------------------------
 
 @pytest.mark.parametrize("url, says", [
-    ("udpin:foo", "bad UDP URL"), ("udpout:127.0.0.1:0", "bad UDP URL"), ("tcp:1.2.3.4:5", "unknown transport URL"),
+    ("udpin:foo", "bad UDP URL"), ("udpout:127.0.0.1:0", "bad UDP URL"), ("tcpx:1.2.3.4:5", "unknown transport URL"), ("tcp:host", "bad TCP URL"),
     ("udpout:no-such-host.invalid:14560", "unknown host"), ("udpin:127.0.0.1:70000", "bad UDP URL"),
     ("serial:/dev/does-not-exist:57600", "cannot open the device"), ("serial:/dev/ttyS0:fast", "bad serial URL"),
 ])
