@@ -46,6 +46,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mavlink_bridge import dialect
+from run_core.userfiles import read_user_file
 
 mav = dialect.load()
 _SIGNED = mav.MAVLINK_IFLAG_SIGNED
@@ -98,19 +99,8 @@ def load_key(path: str | os.PathLike | None = None, env: str | None = None) -> b
     text, an env variable that is unset or empty.
     """
     if path is not None:
-        p = Path(path)
         where = f"signing key file {str(path)!r}"
-        try:
-            raw = p.read_bytes()
-        except FileNotFoundError:
-            raise SigningKeyError(f"{where}: no such file") from None
-        except IsADirectoryError:
-            raise SigningKeyError(f"{where}: is a directory") from None
-        except PermissionError:
-            raise SigningKeyError(f"{where}: not readable (permission denied)") from None
-        except OSError as exc:
-            raise SigningKeyError(f"{where}: cannot be read ({exc.strerror or exc})") from None
-        return _parse_key(raw, where)
+        return _parse_key(read_user_file(path, where, SigningKeyError), where)
     if env is not None:
         if not env or not all(c.isalnum() or c == "_" for c in env):
             raise SigningKeyError(f"--signing-key-env {env!r}: not an environment variable name")

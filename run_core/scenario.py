@@ -30,6 +30,7 @@ from controller.scenario_camera import Camera, initial_theta
 from fmu_plant import PARAMETER_DEFAULTS
 from run_core import results
 from run_core.schema import problems_text, scenario_problems
+from run_core.userfiles import read_user_file
 
 #: The shipped scenarios: package data of run_core (``run_core/scenarios/*.toml``; the repository's
 #: top-level ``scenarios/`` is a symbolic link to it), so they are found by name from a wheel too.
@@ -160,17 +161,10 @@ def read_document(path: str | Path) -> dict:
     """Parse a TOML file (UTF-8); every way it can fail (missing, a directory, unreadable, not
     UTF-8, not TOML) is a ScenarioError naming the file."""
     path = Path(path)
+    raw = read_user_file(path, str(path), ScenarioError)
     try:
-        text = path.read_bytes().decode("utf-8")
+        text = raw.decode("utf-8")
         return tomllib.loads(text)
-    except FileNotFoundError:
-        raise ScenarioError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise ScenarioError(f"{path}: is a directory, not a scenario file") from None
-    except PermissionError:
-        raise ScenarioError(f"{path}: not readable (permission denied)") from None
-    except OSError as exc:
-        raise ScenarioError(f"{path}: cannot be read ({exc.strerror or exc})") from None
     except UnicodeDecodeError as exc:
         raise ScenarioError(f"{path}: not UTF-8 text (byte {exc.start}); TOML files are UTF-8") from None
     except tomllib.TOMLDecodeError as exc:

@@ -102,3 +102,12 @@ def rejected(log: list[str], call) -> str:  # noqa: ANN001
     assert status == 3  # fmi2Error / fmi3Error
     assert log, "an error must be logged"
     return log[-1]
+
+
+def call_symbol(f, name: str, *args):  # noqa: ANN001, ANN002, ANN202
+    """Call an FMI function of the binary directly (also one FMPy does not offer for this kind)."""
+    import ctypes
+
+    fn = f.dll[name]
+    fn.restype = ctypes.c_int
+    return fn(ctypes.c_void_p(f.component), *args)

@@ -150,13 +150,6 @@ def _raw(fmu: str, kind: str = "cs"):  # noqa: ANN202
 
 
 
-def _sym(f, name: str, *args):  # noqa: ANN001, ANN002, ANN202
-    """Call an FMI function of the binary directly (also one FMPy does not offer for this kind)."""
-    import ctypes
-
-    fn = f.dll[name]
-    fn.restype = ctypes.c_int
-    return fn(ctypes.c_void_p(f.component), *args)
 
 
 def test_wrong_state_calls_rejected_cs(fmu: str) -> None:
@@ -178,7 +171,7 @@ def test_wrong_state_calls_rejected_cs(fmu: str) -> None:
         assert "read only" in rejected(log, lambda: f.setBoolean([vr["visible"]], [True]))
         assert "not the value reference" in rejected(log, lambda: f.getReal([99999]))
         # an ME function on a CS instance: StepComplete is no ME state
-        assert "illegal call in state StepComplete" in rejected(log, lambda: _sym(f, "fmi2EnterEventMode"))
+        assert "illegal call in state StepComplete" in rejected(log, lambda: call_symbol(f, "fmi2EnterEventMode"))
         assert "currentCommunicationPoint" in rejected(log, lambda: f.doStep(1.0, 0.002))
         assert "invalid" in rejected(log, lambda: f.doStep(0.0, -0.002))
         f.doStep(0.0, 0.002)
@@ -205,7 +198,7 @@ def test_wrong_state_calls_rejected_me(fmu: str) -> None:
         assert "illegal call in state EventMode" in rejected(log, lambda: f.setContinuousStates(x, 13))
         assert "illegal call" in rejected(log, lambda: f.completedIntegratorStep())
         assert "illegal call in state EventMode" in rejected(
-            log, lambda: _sym(f, "fmi2DoStep", ctypes.c_double(0.0), ctypes.c_double(0.1), ctypes.c_int(1))
+            log, lambda: call_symbol(f, "fmi2DoStep", ctypes.c_double(0.0), ctypes.c_double(0.1), ctypes.c_int(1))
         )
         f.newDiscreteStates()
         f.enterContinuousTimeMode()

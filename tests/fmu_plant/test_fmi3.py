@@ -34,7 +34,7 @@ from fmu_plant import (
 )
 from fmu_plant.variables import FMI3_EXTRA_VARIABLES, VARIABLES
 
-from tests.fmu_plant.helpers import REAL_OUT, G, M, P, rejected, wiggle
+from tests.fmu_plant.helpers import REAL_OUT, G, M, P, call_symbol, rejected, wiggle
 
 
 @pytest.fixture(scope="module")
@@ -528,11 +528,6 @@ def test_adjoint_derivatives(fmu3: str) -> None:
 # --- FMI 3.0 state machine and API details -----------------------------------------------------------
 
 
-def _sym(f, name: str, *args):  # noqa: ANN001, ANN002, ANN202
-    """Call an FMI function of the binary directly (one FMPy does not offer for this kind)."""
-    fn = f.dll[name]
-    fn.restype = ctypes.c_int
-    return fn(ctypes.c_void_p(f.component), *args)
 
 
 def test_state_machine_cs(fmu3: str) -> None:
@@ -571,10 +566,10 @@ def test_state_machine_cs(fmu3: str) -> None:
         assert "structural parameters" in rejected(log, f.enterConfigurationMode)
         n_dep = ctypes.c_size_t()
         assert "providesPerElementDependencies" in rejected(
-            log, lambda: _sym(f, "fmi3GetNumberOfVariableDependencies", ctypes.c_uint(vr["z"]), ctypes.byref(n_dep)))
+            log, lambda: call_symbol(f, "fmi3GetNumberOfVariableDependencies", ctypes.c_uint(vr["z"]), ctypes.byref(n_dep)))
         assert "providesEvaluateDiscreteStates" in rejected(log, lambda: f.fmi3EvaluateDiscreteStates(f.component))
         assert "maxOutputDerivativeOrder" in rejected(log, lambda: f.getOutputDerivatives([vr["z"]], [1]))
-        assert "only for Model Exchange" in rejected(log, lambda: _sym(f, "fmi3GetNumberOfContinuousStates", ctypes.byref(ctypes.c_size_t())))
+        assert "only for Model Exchange" in rejected(log, lambda: call_symbol(f, "fmi3GetNumberOfContinuousStates", ctypes.byref(ctypes.c_size_t())))
         f.terminate()
         assert "illegal call in state Terminated" in rejected(log, lambda: f.doStep(0.002, 0.002))
         assert f.getFloat64([vr["z"]])[0] > -55.0  # getting is still allowed
@@ -596,7 +591,7 @@ def test_state_machine_me(fmu3: str) -> None:
         assert "illegal call in state EventMode" in rejected(log, lambda: f.setContinuousStates(x, 13))
         assert "illegal call" in rejected(log, lambda: f.completedIntegratorStep())
         assert "illegal call in state EventMode" in rejected(
-            log, lambda: _sym(f, "fmi3DoStep", ctypes.c_double(0.0), ctypes.c_double(0.1), ctypes.c_bool(True),
+            log, lambda: call_symbol(f, "fmi3DoStep", ctypes.c_double(0.0), ctypes.c_double(0.1), ctypes.c_bool(True),
                               None, None, None, None))  # fmt: skip
         assert f.updateDiscreteStates() == (False, False, False, False, False, 0.0)
         f.enterContinuousTimeMode()
