@@ -139,12 +139,15 @@ def build_report(scenario, cfg: HilConfig, summary: dict, imp: ImpairedTransport
         ctrl.append({"process": i, "pid": p.get("pid"), "exit_code": p.get("controller_exit_code"),
                      "message": p.get("controller_message"), "steps": st.get("steps"),
                      "compute_us": st.get("compute_us"), "step_us": st.get("step_us"),
+                     "compute_cpu_us": st.get("compute_cpu_us"), "states_skipped": st.get("states_skipped"),
                      "frames_sent": st.get("frames_sent"), "frames_received": st.get("frames_received"),
                      "rejected": st.get("rejected"), "rejections": st.get("rejections"),
                      "clock_offset_s": st.get("clock_offset_s"), "stats_file_found": bool(st)})
     main = ctrl[0] if ctrl else {}
     period_us = h / K * 1e6
     comp = main.get("compute_us")
+    cpu = main.get("compute_cpu_us")
+    late = (rt.get("lateness_us") or {}).get("p99")
     timing = {
         "speed": K, "period_s": h, "wall_period_us": period_us,
         "achieved_rate_hz": rt.get("achieved_rate_hz"), "nominal_rate_hz": K / h,
@@ -155,6 +158,11 @@ def build_report(scenario, cfg: HilConfig, summary: dict, imp: ImpairedTransport
         "controller_compute_us": comp, "controller_step_us": main.get("step_us"),
         "compute_p99_under_period": (comp["p99"] < period_us) if comp else None,
         "compute_max_under_period": (comp["max"] < period_us) if comp else None,
+        "controller_compute_cpu_us": cpu,
+        "compute_cpu_p99_under_period": (cpu["p99"] < period_us) if cpu else None,
+        # did the machine deliver real time? the plant's own pacing says: no slip, and 99 % of its
+        # steps started less than one wall-clock period late (else other work had the CPU)
+        "schedule_kept": (rt.get("slips") == 0 and late is not None and late < period_us) if rt else None,
     }
     # messages
     istats = imp.report()
@@ -163,7 +171,8 @@ def build_report(scenario, cfg: HilConfig, summary: dict, imp: ImpairedTransport
         "plant": {"frames_sent": summary.get("frames_sent"), "frames_received": summary.get("frames_received"),
                   "rejected": summary.get("rejected_messages"), "rejections": plant_rej,
                   "stale_setpoints": summary.get("stale_setpoints"),
-                  "send_errors": getattr(imp.inner, "send_errors", 0)},
+                  "send_errors": getattr(imp.inner, "send_errors", 0),
+                  "dropped_bytes": getattr(imp.inner, "dropped_bytes", 0)},
         "controller": [{k: c[k] for k in ("process", "frames_sent", "frames_received", "rejected", "rejections")}
                        for c in ctrl],
         "link": istats,

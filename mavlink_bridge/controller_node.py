@@ -25,7 +25,8 @@ theta-hat) do not extrapolate across the outage; the setpoint still echoes the r
 Logged as ``gap_clamped``. None (the default) = off; a run without gaps is unaffected either way.
 
 Timing and statistics (``stats_path``): the compute time of each step (complete state in ->
-setpoint handed to the transport) and of ``controller.step`` alone are kept; a JSON snapshot
+setpoint handed to the transport; wall clock, and the same span in this thread's CPU time, which
+other processes taking the CPU do not lengthen) and of ``controller.step`` alone are kept; a JSON snapshot
 (percentiles, link counts, events) is written atomically every 0.5 s and at exit, so a
 killed controller leaves its statistics up to the last half second.
 
@@ -109,6 +110,8 @@ class ControllerNode:
         self.pending_intervals: dict[int, int] = {}      # message id -> requests sent
         self.message = ""
         self.compute_s: list[float] = []     # per step: complete state -> setpoint sent, s
+        self.compute_cpu_s: list[float] = [] # the same span in CPU time of this thread, s (not
+                                             # lengthened by other processes taking the CPU)
         self.step_s: list[float] = []        # per step: controller.step alone, s
         self.events: list[dict] = []
         self.clock_offset = 0.0              # s the controller's clock lags the stamps (max_gap_s)
@@ -183,7 +186,7 @@ class ControllerNode:
             if stamp == self.last_stamp and self.last_reply:
                 self.link.send(*self.last_reply)
             return None
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         meas = codec.measurement(att, pos, feat)
         self._watch(meas)
         t_ctrl = meas.t
@@ -204,6 +207,7 @@ class ControllerNode:
         reply = [codec.setpoint_message(cmd, stamp, self.cfg.mode, self.cfg.limits, self.cfg.target)]
         self.link.send(*reply)             # first, so that the plant steps while we do the rest
         self.compute_s.append(time.perf_counter() - t0)
+        self.compute_cpu_s.append(time.thread_time() - c0)
         self.step_s.append(t1 - t0)
         if self.cfg.diagnostics:
             trace = getattr(self.ctrl, "trace", None)      # the cheap per-step subset, if offered
@@ -241,6 +245,7 @@ class ControllerNode:
         return {"pid": os.getpid(), "started_unix_s": self._wall0, "steps": self.steps,
                 "last_stamp_s": self.last_stamp / 1e6 if self.last_stamp >= 0 else None,
                 "period_s": self.cfg.period_s, "compute_us": pct(self.compute_s),
+                "compute_cpu_us": pct(self.compute_cpu_s),
                 "step_us": pct(self.step_s), "frames_sent": self.link.frames_sent,
                 "frames_received": self.link.frames_received, "rejected": self.link.rejected,
                 "rejections": dict(self.link.rejections), "events": list(self.events),

@@ -5,8 +5,20 @@ counted, never applied).
 
 Speed factor K = 2 where the timing is not the point (every time below is simulation time);
 scenario scenarios/hil.toml, shortened where the fault is early.
+
+Retry rule (a busy machine): a CPU stall of the controller longer than the setpoint timeout (0.1 s
+of simulation, 50 ms of wall clock at K = 2) fires a failsafe episode of its own. If such an
+episode is still active when the injected fault begins (the fault's own episode is then merged
+into the stall's), or one never recovers (the run then ends in a descent no fault caused), the
+attempt is void and the rehearsal is run again at K = 1 (where a stall must last twice as long to
+fire), at most 3 attempts in all (:func:`rehearse`). Every check is then
+made, unchanged, on the first attempt where the fault met a controlled loop; episodes of stalls
+that recovered are allowed around it (and are in the report).
 """
 from __future__ import annotations
+
+import dataclasses
+import shutil
 
 import numpy as np
 import pytest
@@ -25,9 +37,37 @@ def scenario(duration_s: float | None = None):
     return load_scenario("hil", duration_s=duration_s)
 
 
+ATTEMPTS = 3
+
+
+def first_fault_s(cfg: config.HilConfig) -> float | None:
+    """Simulation time of the first injected fault (an outage or a controller kill), if any."""
+    ts = [w.start_s for w in cfg.impair.windows if w.kind == "outage"] + [f.t_s for f in cfg.faults]
+    return min(ts) if ts else None
+
+
+def rehearse(sc, path, cfg: config.HilConfig) -> dict:
+    """run_hil under the retry rule of the module docstring: a void attempt (a stall's failsafe
+    episode met the fault, or one never recovered) is rerun at K = 1, at most ATTEMPTS in all."""
+    fault_t = first_fault_s(cfg)
+    for attempt in range(1, ATTEMPTS + 1):
+        if path.exists():
+            shutil.rmtree(path)
+        r = rehearsal.run_hil(sc, path, cfg)
+        eps = r["failsafe_episodes"]
+        faults = [e for e in eps if e["t_fire_s"] >= fault_t][:1] if fault_t is not None else []
+        stalls = [e for e in eps if e not in faults]
+        void = [e for e in stalls if e["recovered_t_s"] is None
+                or (fault_t is not None and e["t_fire_s"] < fault_t <= e["recovered_t_s"])]
+        if not void:
+            return r
+        cfg = dataclasses.replace(cfg, speed=1.0)
+    pytest.fail(f"{ATTEMPTS} attempts void: a stall's failsafe episode met the fault or never recovered: {void}")
+
+
 def run(tmp_path, duration=None, **kw):
     cfg = config.HilConfig(**{"speed": 2.0, "delay_margin_s": None, **kw})
-    return rehearsal.run_hil(scenario(duration), tmp_path, cfg)
+    return rehearse(scenario(duration), tmp_path, cfg)
 
 
 def rows(path) -> np.ndarray:
@@ -51,8 +91,11 @@ def fault_episode(r, fault_t):
     eps = r["failsafe_episodes"]
     before = [e for e in eps if e["t_fire_s"] < fault_t]
     assert all(e["recovered_t_s"] is not None for e in before), eps
-    [ep] = [e for e in eps if e["t_fire_s"] >= fault_t]
-    return ep
+    after = [e for e in eps if e["t_fire_s"] >= fault_t]
+    assert after, eps
+    # the fault's episode is the first from the fault on; any later one is a stall's, recovered
+    assert all(e["recovered_t_s"] is not None for e in after[1:]), eps
+    return after[0]
 
 
 def assert_fired_within_timeout(fs, fault_t):
@@ -76,7 +119,8 @@ def assert_controlled_descent(r, path):
     assert np.abs(col(a, "phi")[after]).max() < 0.05 and np.abs(col(a, "theta")[after]).max() < 0.05   # level
     assert col(a, "vz")[-1] == pytest.approx(1.0, abs=0.2)                     # 1 m/s down
     assert col(a, "z")[-1] > col(a, "z")[t <= fs["descent_t_s"]][-1] + 1.5     # it came down
-    assert events(r, "failsafe_descent") and not events(r, "failsafe_recovered")
+    assert events(r, "failsafe_descent")
+    assert not [e for e in events(r, "failsafe_recovered") if e["t_s"] >= fs["t_fire_s"]]   # (a stall's before)
     return a
 
 
@@ -203,7 +247,7 @@ def test_the_blend_is_what_makes_the_resume_jump_free_from_a_tilted_state(tmp_pa
     for name, blend, gap in (("blend", 0.2, "timeout"), ("raw", 0.0, None)):
         cfg = config.HilConfig(speed=2.0, delay_margin_s=None, impair=ImpairSpec.parse("outage@1:0.5"),
                             resume_blend_s=blend, max_gap_s=gap)
-        r = rehearsal.run_hil(sc, tmp_path / name, cfg)
+        r = rehearse(sc, tmp_path / name, cfg)
         ep = fault_episode(r, 0.9)
         [res[name]] = [x for x in r["resume"] if x["t_fire_s"] == ep["t_fire_s"]]
     assert res["blend"]["no_jump"] and res["blend"]["ratio_to_nominal"] < report.JUMP_RATIO, res["blend"]

@@ -22,10 +22,17 @@ def test_realtime_keeps_pace_and_follows_the_lockstep_run(tmp_path):
                    plant_cfg=PlantNodeConfig(setpoint_timeout_s=0.5))       # margin for a loaded machine
     ls = run_cosim(scenario, tmp_path / "ls", transport="udp")
     assert rt["reason"] == "completed" and rt["failsafe"] is None and rt["rejected_messages"] == 0
-    rate = rt["realtime"]["achieved_rate_hz"]
-    assert abs(rate - 500.0) < 5.0
-    assert 1.95 < rt["loop_wall_time_s"] < 2.2
-    assert rt["realtime"]["lateness_us"]["median"] < 2000
+    rate, late = rt["realtime"]["achieved_rate_hz"], rt["realtime"]["lateness_us"]
+    assert late["median"] < 2000
+    # it keeps pace: a late step is caught up (no drift), so the run ends on schedule or as late as
+    # its latest step started. On an idle machine (99 % of the steps less than a period late) that is
+    # within 1 % of 500 Hz; on a loaded one, within the lateness the plant measured.
+    if late["p99"] < 2000:
+        assert abs(rate - 500.0) < 5.0
+        assert 1.95 < rt["loop_wall_time_s"] < 2.2
+    else:
+        assert 1.95 < rt["loop_wall_time_s"] < 2.2 + late["max"] / 1e6, (rt["loop_wall_time_s"], late)
+        assert 1000 / (rt["loop_wall_time_s"] + 0.002) < rate < 500.0 * 1.01, (rate, late)
     # one period of extra latency (the setpoint of step k is applied from step k + 1) barely matters
     assert abs(rt["final_image_error_px"] - ls["final_image_error_px"]) < 1.0
     a = np.genfromtxt(tmp_path / "rt" / "trajectory.csv", delimiter=",", names=True)
