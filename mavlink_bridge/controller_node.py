@@ -35,7 +35,8 @@ theta-hat) do not extrapolate across the outage; the setpoint still echoes the r
 Logged as ``gap_clamped``. None (the default) = off; a run without gaps is unaffected either way.
 
 Timing and statistics (``stats_path``): the compute time of each step (complete state in ->
-setpoint handed to the transport) and of ``controller.step`` alone are kept; a JSON snapshot
+setpoint handed to the transport; wall clock, and the same span in this thread's CPU time, which
+other processes taking the CPU do not lengthen) and of ``controller.step`` alone are kept; a JSON snapshot
 (percentiles, link counts, events) is written atomically every 0.5 s and at exit, so a
 killed controller leaves its statistics up to the last half second.
 
@@ -131,8 +132,10 @@ class ControllerNode:
         self.pending_intervals: dict[int, int] = {}      # message id -> requests sent
         self.message = ""
         self.compute_us = Samples()          # per step: complete state -> setpoint sent, us
+        self.compute_cpu_us = Samples()      # the same span in CPU time of this thread, us (not
+                                             # lengthened by other processes taking the CPU)
         self.step_us = Samples()             # per step: controller.step alone, us
-        self._over = {"compute_us": 0, "step_us": 0}   # steps longer than the period
+        self._over = {"compute_us": 0, "compute_cpu_us": 0, "step_us": 0}   # steps longer than the period
         self.events: list[dict] = BoundedLog()
         self.clock_offset = 0.0              # s the controller's clock lags the stamps (max_gap_s)
         self.feature_visible: bool | None = None
@@ -226,7 +229,7 @@ class ControllerNode:
             self.link.reject("future_stamp")
             return None
         self._stepped_wall = now
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         meas = codec.measurement(att, pos, feat)
         self._watch(meas)
         t_ctrl = meas.t
@@ -247,6 +250,7 @@ class ControllerNode:
         reply = [codec.setpoint_message(cmd, stamp, self.cfg.mode, self.cfg.limits, self.cfg.target)]
         self.link.send(*reply)             # first, so that the plant steps while we do the rest
         self._time("compute_us", (time.perf_counter() - t0) * 1e6)
+        self._time("compute_cpu_us", (time.thread_time() - c0) * 1e6)
         self._time("step_us", (t1 - t0) * 1e6)
         if self.cfg.diagnostics:
             trace = getattr(self.ctrl, "trace", None)      # the cheap per-step subset, if offered
@@ -286,6 +290,7 @@ class ControllerNode:
         return {"pid": os.getpid(), "started_unix_s": self._wall0, "steps": self.steps,
                 "last_stamp_s": self.last_stamp / 1e6 if self.last_stamp >= 0 else None,
                 "period_s": self.cfg.period_s, "compute_us": pct("compute_us"),
+                "compute_cpu_us": pct("compute_cpu_us"),
                 "step_us": pct("step_us"), "frames_sent": self.link.frames_sent,
                 "frames_received": self.link.frames_received, "rejected": self.link.rejected,
                 "rejections": dict(self.link.rejections), "foreign_heartbeats": self.link.foreign_heartbeats,
