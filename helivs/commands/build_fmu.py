@@ -2,10 +2,12 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
-from fmu_plant import BuildError, build_fmu, variables_markdown
+from fmu_plant import build_fmu, variables_markdown
+from run_core.outdir import prepare_out_dir
+
+from .common import UsageError
 
 
 def add_parser(sub) -> None:
@@ -24,17 +26,17 @@ def add_parser(sub) -> None:
 
 
 def _build(args: argparse.Namespace) -> int:
-    try:
-        print(build_fmu(args.out, fmi_version=args.fmi))
-    except BuildError as exc:
-        print(f"helivs build-fmu: {exc}", file=sys.stderr)
-        return 2
+    """BuildError (no compiler, a failed compile) and an unusable --out are user errors (exit 2)."""
+    prepare_out_dir(args.out, marker=False, allow_existing=True)
+    print(build_fmu(args.out, fmi_version=args.fmi))
     return 0
 
 
 def _docs(args: argparse.Namespace) -> int:
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.is_dir():
+        raise UsageError(f"--out {out}: is a directory (give the markdown file's name)")
+    prepare_out_dir(out.parent, marker=False, allow_existing=True)
     out.write_text(variables_markdown())
     print(out)
     return 0
