@@ -59,8 +59,10 @@ def test_the_wheel_holds_the_package_data(installed):
         assert f in names, f
     meta = next(n for n in names if n.endswith(".dist-info/METADATA"))
     text = zipfile.ZipFile(installed["wheel"]).read(meta).decode()
-    assert "Provides-Extra: campaign" in text and "Requires-Dist: numpy>=2.1.3" in text
-    assert "lxml" not in text and "Requires-Dist: dask" not in text.split("Provides-Extra")[0]
+    requires = [ln for ln in text.splitlines() if ln.startswith("Requires-Dist:")]
+    assert "Provides-Extra: campaign" in text and "Requires-Dist: numpy>=2.1.3" in requires
+    assert not [r for r in requires if "lxml" in r]
+    assert [r for r in requires if "dask" in r] == ['Requires-Dist: dask[distributed]>=2024.8; extra == "campaign"']
 
 
 def test_helivs_run_from_a_wheel_outside_the_source_tree(installed):
