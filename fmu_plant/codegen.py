@@ -106,15 +106,7 @@ def model_description(source_files: list[str] | None = None) -> str:
         f"    {caps}" + (f">{src}</ModelExchange>" if src else "/>"),
         f'  <CoSimulation modelIdentifier="{MODEL_IDENTIFIER}" canHandleVariableCommunicationStepSize="true"',
         f"    {caps}" + (f">{src}</CoSimulation>" if src else "/>"),
-        "  <UnitDefinitions>",
-        *_unit_lines(units),
-        "  </UnitDefinitions>",
-        "  <LogCategories>",
-        '    <Category name="logStatusWarning" description="warnings"/>',
-        '    <Category name="logStatusError" description="errors (always reported)"/>',
-        '    <Category name="logEvents" description="mode changes and events (debug logging)"/>',
-        "  </LogCategories>",
-        '  <DefaultExperiment startTime="0" stopTime="10" stepSize="0.002"/>',
+        *_units_categories_experiment(units),
         "  <ModelVariables>",
     ]
     for i, v in enumerate(VARIABLES):
@@ -159,6 +151,21 @@ def model_description(source_files: list[str] | None = None) -> str:
     return "\n".join(lines)
 
 
+def _units_categories_experiment(units) -> list[str]:
+    """The UnitDefinitions, LogCategories and DefaultExperiment elements (same in FMI 2.0 and 3.0)."""
+    return [
+        "  <UnitDefinitions>",
+        *_unit_lines(units),
+        "  </UnitDefinitions>",
+        "  <LogCategories>",
+        '    <Category name="logStatusWarning" description="warnings"/>',
+        '    <Category name="logStatusError" description="errors (always reported)"/>',
+        '    <Category name="logEvents" description="mode changes and events (debug logging)"/>',
+        "  </LogCategories>",
+        '  <DefaultExperiment startTime="0" stopTime="10" stepSize="0.002"/>',
+    ]
+
+
 def _unit_lines(units: list[str]) -> list[str]:
     lines = []
     for u in units:
@@ -193,15 +200,7 @@ def model_description_fmi3() -> str:
         f"    {caps}/>",
         f'  <CoSimulation modelIdentifier="{MODEL_IDENTIFIER}" canHandleVariableCommunicationStepSize="true"',
         f'    {caps} hasEventMode="false"/>',
-        "  <UnitDefinitions>",
-        *_unit_lines(units),
-        "  </UnitDefinitions>",
-        "  <LogCategories>",
-        '    <Category name="logStatusWarning" description="warnings"/>',
-        '    <Category name="logStatusError" description="errors (always reported)"/>',
-        '    <Category name="logEvents" description="mode changes and events (debug logging)"/>',
-        "  </LogCategories>",
-        '  <DefaultExperiment startTime="0" stopTime="10" stepSize="0.002"/>',
+        *_units_categories_experiment(units),
         "  <ModelVariables>",
     ]
     for v in allv:
