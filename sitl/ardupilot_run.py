@@ -206,8 +206,9 @@ class ArduPilotRun(SitlRun):
     def _ready_to_arm(self) -> bool:
         r = self.router
         t_sent, n_seen = self._interlock_sent_at
-        if (self.vehicle_time() - t_sent > 2.0
-                and any("Motor Interlock Enabled" in t for _w, _s, t in r.statustexts[n_seen:])):
+        if self.vehicle_time() - t_sent < 1.0:      # texts still in flight when it was sent do not count
+            self._interlock_sent_at = (t_sent, len(r.statustexts))
+        elif any("Motor Interlock Enabled" in t for _w, _s, t in r.statustexts[n_seen:]):
             self.command_ack(apm.MAV_CMD_DO_AUX_FUNCTION, (AUX_MOTOR_INTERLOCK, 0), "motor interlock low")
             self._interlock_sent_at = (self.vehicle_time(), len(r.statustexts))
             self.note("motor interlock low again (ArduPilot still reported it enabled)")

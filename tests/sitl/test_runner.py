@@ -49,9 +49,10 @@ FAKE = textwrap.dedent('''\
         if conn is None:
             continue
         rc_live = frame >= rc_live_frame
-        if frame == rc_live_frame:       # RC input starts: RC8 is read, the interlock is enabled again
-            interlock_enabled = True
+        if frame == rc_live_frame:       # RC input starts ...
             ap.statustext_send(apm.MAV_SEVERITY_INFO, b"RCInput: decoding UDP (Pulses)")
+        if frame == rc_live_frame + 60:  # ... and RC8 is read ~50 ms later (measured 1.80 -> 1.85 s):
+            interlock_enabled = True     # an interlock command sent in between is overwritten
             ap.statustext_send(apm.MAV_SEVERITY_INFO, b"RC8: MotorInterlock MIDDLE")
         if frame % 600 == 0:
             ap.heartbeat_send(apm.MAV_TYPE_HELICOPTER, apm.MAV_AUTOPILOT_ARDUPILOTMEGA, 1, custom_mode, 3)
@@ -153,6 +154,8 @@ def test_setup_sequence_against_a_fake_sitl(fake_binary, tmp_path, monkeypatch, 
     if mode != "never_ready":     # the interlock went low after RC input started: pre-arm passed
         assert "ready" in summary["milestones_vehicle_s"]
         assert summary["milestones_vehicle_s"]["ready"] > (2.0 if mode == "late_rc" else 1.0)
+        # ... at the first command: sent after RC8 was read, it was not overwritten
+        assert not any("interlock low again" in e["what"] for e in summary["events"]), [e["what"][:60] for e in summary["events"]]
     assert (out / "autopilot.tlog").stat().st_size > 0
     assert "GUID_OPTIONS 8" in (out / "sitl" / "helivs-heli.parm").read_text()
     from pymavlink import mavutil
