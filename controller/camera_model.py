@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .jit import njit
+
 I_N33 = 37                                      # index of n33 in theta39
 FREE38 = np.array([i for i in range(39) if i != I_N33])
 
@@ -91,28 +93,41 @@ def depth(theta39, R, xi) -> float:
     return float(P[2, 0, 0] + P[2, 1, 1] + P[2, 2, 2] + theta39[38])
 
 
-# Levi-Civita: _EPS[c, 3 a + b] = eps_abc, so (s @ _EPS).reshape(3, 3)[a, b] = eps_abc s_c = -sk(s)
-_EPS = np.zeros((3, 9))
-for _a, _b, _c in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
-    _EPS[_c, 3 * _a + _b] = 1.0
-    _EPS[_c, 3 * _b + _a] = -1.0
-_EPS_T = _EPS.T.copy()
-
-
 def interaction_matrix(theta39, R, xi, y) -> np.ndarray:
     """Depth-independent interaction matrix A (eq. 6), shape (2, 6), acting on [v_body; w].
 
+    theta39 : (39,); R : (3, 3) body -> NED; xi : (3,) NED position, m; y : (2,) pixel, px.
     ``y' = A [v_body; w] / cz``.  ``A = [-M, M sk(p_b)]`` with ``M = N[:2, :3] - y n3[:3]^T``; row
     i of ``M sk(p_b)`` is ``M_i x p_b``, computed from the products P (eq. 7 parameters only):
-    ``(M_i x p)_c = eps_cab Z_i[a, b]`` with ``Z_i = P[i] - y_i P[2]``.
+    ``(M_i x p)_c = eps_cab Z_i[a, b]`` with ``Z_i = P[i] - y_i P[2]``.  Compiled (controller.jit).
     """
+    return _interaction_matrix(np.ascontiguousarray(theta39, dtype=np.float64),
+                               np.ascontiguousarray(R, dtype=np.float64),
+                               np.ascontiguousarray(xi, dtype=np.float64),
+                               np.ascontiguousarray(y, dtype=np.float64))
+
+
+@njit
+def _interaction_matrix(theta39, R, xi, y):
     N = theta39[27:].reshape(3, 4)
-    # P[k, a, b] = n_ka p_b = (R^T (Q[k, a] - n_ka xi))_b, as (3, 9)
-    P = (theta39[:27].reshape(9, 3) @ R
-         - np.multiply.outer(N[:, :3].ravel(), R.T @ xi)).reshape(3, 9)
+    Q = theta39[:27].reshape(3, 3, 3)                 # Q[k, a, l] = n_ka x_l
+    # P[k, a, b] = n_ka p_b = (R^T (Q[k, a] - n_ka xi))_b
+    P = np.empty((3, 3, 3))
+    for k in range(3):
+        for a in range(3):
+            for b in range(3):
+                acc = 0.0
+                for l in range(3):
+                    acc += (Q[k, a, l] - N[k, a] * xi[l]) * R[l, b]
+                P[k, a, b] = acc
     A = np.empty((2, 6))
-    A[:, :3] = y[:, None] * N[2, :3] - N[:2, :3]
-    A[:, 3:] = (P[:2] - y[:, None] * P[2]) @ _EPS_T
+    for i in range(2):
+        for c in range(3):
+            A[i, c] = y[i] * N[2, c] - N[i, c]
+        Z = P[i] - y[i] * P[2]
+        A[i, 3] = Z[1, 2] - Z[2, 1]                   # eps_0ab Z[a, b]
+        A[i, 4] = Z[2, 0] - Z[0, 2]
+        A[i, 5] = Z[0, 1] - Z[1, 0]
     return A
 
 
@@ -123,17 +138,32 @@ def functional_A(Omega: np.ndarray, R, xi, y) -> np.ndarray:
     estimator's ``Y_p^T o`` (eq. 37) and for the gradient of the U2 barrier.  Derivation:
     ``sum_r [-Omega_r,v . M_r + M_r . (p x s_r)]``, ``M_r = sum_k coef[r, k] n_k``,
     ``m . (p x s) = sum_ab m_a p_b T[a, b]`` with ``T = -sk(s)``, and
-    ``n_ka p_b = (R^T (Q_ka - n_ka xi))_b``.
+    ``n_ka p_b = (R^T (Q_ka - n_ka xi))_b``.  Compiled (controller.jit).
     """
-    coef = np.array([[1.0, 0.0, -y[0]], [0.0, 1.0, -y[1]]])        # M_r = sum_k coef[r,k] n_k
-    cT = coef.T
-    Tk = (cT @ (Omega[:, 3:] @ _EPS)).reshape(9, 3)                 # sum_r coef[r,k] T_r, (k a, b)
-    TR = Tk @ R.T                                                   # (k a, l)
-    out = np.empty(39)
-    out[:27] = TR.ravel()
-    Nb = out[27:].reshape(3, 4)
-    Nb[:, :3] = -(TR @ xi).reshape(3, 3) - cT @ Omega[:, :3]
-    Nb[:, 3] = 0.0
+    return _functional_A(np.ascontiguousarray(Omega, dtype=np.float64),
+                         np.ascontiguousarray(R, dtype=np.float64),
+                         np.ascontiguousarray(xi, dtype=np.float64),
+                         np.ascontiguousarray(y, dtype=np.float64))
+
+
+@njit
+def _functional_A(Omega, R, xi, y):
+    out = np.zeros(39)
+    for r in range(2):
+        s0, s1, s2 = Omega[r, 3], Omega[r, 4], Omega[r, 5]
+        # T_r = -sk(s_r): T[a, b] = eps_abc s_c
+        T = ((0.0, s2, -s1), (-s2, 0.0, s0), (s1, -s0, 0.0))
+        for k in range(3):
+            ck = (1.0 if k == r else 0.0) - (y[r] if k == 2 else 0.0)   # M_r = sum_k coef[r, k] n_k
+            if ck == 0.0:
+                continue
+            for a in range(3):
+                xa = 0.0
+                for l in range(3):
+                    TR = ck * (T[a][0] * R[l, 0] + T[a][1] * R[l, 1] + T[a][2] * R[l, 2])
+                    out[9 * k + 3 * a + l] += TR            # d/d(n_ka x_l)
+                    xa += TR * xi[l]
+                out[27 + 4 * k + a] -= xa + ck * Omega[r, a]   # d/d(n_ka); d/d(n_k4) = 0
     return out
 
 

@@ -27,39 +27,55 @@ import math
 import numpy as np
 
 from . import camera_model as cm
+from .jit import njit
+
+
+@njit
+def u1_coef(nsq: float, alpha: float, beta: float):
+    """U1 (eq. 36) of |theta|^2 = ``nsq`` and c with dU1/dtheta = c theta, overflow-free.
+
+    Returns (U1, c); both are exactly 0.0 when exp(-alpha nsq) underflows (x > ~745).
+    """
+    q = math.exp(-alpha * nsq)                         # underflows to 0.0 for x > ~745
+    if q == 0.0:
+        return 0.0, 0.0                                # exact underflow: U1 = dU1 = 0
+    den = 1.0 - (1.0 - beta) * q                       # (e^x - 1 + beta) e^-x
+    return q / den, -2.0 * alpha * q / (den * den)
 
 
 def U1_and_grad(theta: np.ndarray, alpha: float, beta: float, fixed_sq: float = 0.0):
-    """U1 (eq. 36) and dU1/dtheta, overflow-free.  Returns (U1, grad (n,), theta_p^T grad).
+    """U1 (eq. 36) and dU1/dtheta, overflow-free.  Returns (U1, grad (n,) or None, theta_p^T grad).
 
     ``fixed_sq`` is subtracted from |theta|^2 (1.0 when theta is theta39 with n33 = 1 fixed, so
     the norm is that of the 38 estimated entries; the n33 entry of grad is then meaningless and
-    masked by Lambda^-1 = 0).
+    masked by Lambda^-1 = 0).  grad is None on exact underflow (U1 = dU1 = 0).
     """
     nsq = float(theta @ theta) - fixed_sq
-    x = alpha * nsq
-    q = math.exp(-x)                                   # underflows to 0.0 for x > ~745
-    den = 1.0 - (1.0 - beta) * q                       # (e^x - 1 + beta) e^-x
-    if q == 0.0:
-        return 0.0, None, 0.0                          # exact underflow: U1 = dU1 = 0
-    U1 = q / den
-    coef = -2.0 * alpha * q / (den * den)              # dU1/dtheta = coef * theta
+    U1, coef = u1_coef(nsq, alpha, beta)
+    if coef == 0.0:
+        return 0.0, None, 0.0
     return U1, coef * theta, coef * nsq
 
 
+@njit
 def det_barrier(theta39, R, xi, y, rho: float, D0: float):
-    """U2 = rho D0 / det(A_p A_p^T) and its exact gradient (39,).  Returns (U2, grad, D)."""
-    A = cm.interaction_matrix(theta39, R, xi, y)
-    Ap = np.column_stack([A[:, 4], -A[:, 3], A[:, 2], A[:, 5]])
-    G = Ap @ Ap.T
-    D = G[0, 0] * G[1, 1] - G[0, 1] * G[1, 0]
-    adj = np.array([[G[1, 1], -G[0, 1]], [-G[1, 0], G[0, 0]]])
-    Xi = 2.0 * adj @ Ap                                # dD = sum(Xi * dA_p)
-    Om = np.zeros((2, 6))
-    Om[:, 4], Om[:, 3], Om[:, 2], Om[:, 5] = Xi[:, 0], -Xi[:, 1], Xi[:, 2], Xi[:, 3]
-    dD = cm.functional_A(Om, R, xi, y)
-    U2 = rho * D0 / D
-    return U2, -rho * D0 / (D * D) * dD, D
+    """U2 = rho D0 / det(A_p A_p^T) and its exact gradient (39,).  Returns (U2, grad, D).
+
+    theta39 (39,), R (3, 3), xi (3,), y (2,) float arrays.
+    """
+    A = cm._interaction_matrix(theta39, R, xi, y)
+    Ap = np.empty((2, 4))
+    Ap[:, 0], Ap[:, 1], Ap[:, 2], Ap[:, 3] = A[:, 4], -A[:, 3], A[:, 2], A[:, 5]
+    G00 = Ap[0, 0] ** 2 + Ap[0, 1] ** 2 + Ap[0, 2] ** 2 + Ap[0, 3] ** 2
+    G11 = Ap[1, 0] ** 2 + Ap[1, 1] ** 2 + Ap[1, 2] ** 2 + Ap[1, 3] ** 2
+    G01 = Ap[0, 0] * Ap[1, 0] + Ap[0, 1] * Ap[1, 1] + Ap[0, 2] * Ap[1, 2] + Ap[0, 3] * Ap[1, 3]
+    D = G00 * G11 - G01 * G01
+    Om = np.zeros((2, 6))                              # dD = sum(Xi * dA_p), Xi = 2 adj(G) A_p
+    for c, (col, sgn) in enumerate(((4, 1.0), (3, -1.0), (2, 1.0), (5, 1.0))):
+        Om[0, col] = sgn * 2.0 * (G11 * Ap[0, c] - G01 * Ap[1, c])
+        Om[1, col] = sgn * 2.0 * (-G01 * Ap[0, c] + G00 * Ap[1, c])
+    dD = cm._functional_A(Om, R, xi, y)
+    return rho * D0 / D, -rho * D0 / (D * D) * dD, D
 
 
 class ImageStore:
@@ -82,6 +98,10 @@ class ImageStore:
         self.G = np.zeros((39, 39))                    # sum W^T W (for |e|)
         self.t_next: float | None = None
         self.version = 0
+
+    def due(self, t: float) -> bool:
+        """Whether ``maybe_store`` at t would act (cheap: the per-step check)."""
+        return self.t_next is None or t + 1e-9 >= self.t_next
 
     def maybe_store(self, t: float, R, xi, y) -> bool:
         """Store the image at t if one is due; returns True when the set changed."""

@@ -23,71 +23,241 @@ import numpy as np
 
 from . import camera_model as cm
 from . import estimator as est
-from .backstepping import Chain, _mtv, _mv, euler_to_R_list, rate_law, torque_law
+from .backstepping import NO_REF, _mtv, _mv, chain, euler_to_R, rate_law, torque_law
 from .config import ControllerConfig
-from .types import Command, Measurement
+from .jit import njit
+from .types import Command, Measurement, pack_measurement
+
+# Scalar state of a controller, ``PaperController._st`` (float64; NaN = not yet set).
+S_T_PREV, S_U, S_DU, S_DDU, S_HAVE_RHS, S_MINV_DT, S_D0, S_LOST, S_N_IMAGES = range(9)
+N_STATE = 9
+# Constant parameters, ``PaperController._prm``.
+(P_M, P_G, P_C1, P_C2, P_Z_BAR, P_PSI_BAR, P_YD_U, P_YD_V, P_K3, P_K4, P_ALPHA1, P_BETA1,
+ P_FIXED_SQ, P_RATE_MODE, P_ADAPT, P_U2_DET, P_U2_RHO, P_IMPLICIT, P_N38) = range(19)
+N_PARAM = 19
+# Outputs of one step, ``PaperController._out``: the command, then what diagnostics() and
+# trace() report (the chain's errors, the image error, the estimator's health).
+(O_U, O_TAU_X, O_TAU_Y, O_TAU_Z, O_WD_P, O_WD_Q, O_WD_R, O_DY_U, O_DY_V, O_D1, O_D2, O_D3, O_D4,
+ O_E3, O_E4, O_KAPPA, O_U1, O_U2, O_TH_NORM, O_E_NORM, O_E1_U, O_E1_V) = range(22)
+N_OUT = 22
+
+
+@njit
+def integrate(dt, st, prm, theta, rhs, Linv, H, Minv):
+    """Integrate the controller's states over dt (module docstring): u, u' exactly for a held
+    u'' (eq. 19; rate mode: u' = u'_d held), theta-hat by eq. 37 (``integrate_theta``)."""
+    if prm[P_RATE_MODE] != 0.0:
+        st[S_U] += st[S_DU] * dt                # u' = u'_d (first-order extension, rate mode)
+    else:
+        st[S_U] += st[S_DU] * dt + 0.5 * st[S_DDU] * dt * dt   # eq. 19, u'' held over dt
+        st[S_DU] += st[S_DDU] * dt
+    if prm[P_ADAPT] != 0.0 and st[S_HAVE_RHS] != 0.0:
+        integrate_theta(dt, st, prm, theta, rhs, Linv, H, Minv)
+
+
+@njit
+def integrate_theta(dt, st, prm, theta, rhs, Linv, H, Minv):
+    """eq. 37 over dt: explicit for the Y_p^T o and potential terms (``rhs``, computed at the
+    previous call), backward Euler for the stiff sum_j W_j^T K5 e_j = H39 theta39 (the
+    38-parameter offset is the n33 column of H39, kept exactly since theta39[n33] = 1).
+    Minv = (1 + dt Lambda^-1 H)^-1 is cached while dt (to 1e-12 s) and the image set hold
+    (``S_MINV_DT`` NaN = stale)."""
+    n = theta.size
+    if st[S_N_IMAGES] == 0.0:
+        for i in range(n):
+            theta[i] += dt * Linv[i] * rhs[i]
+        return
+    if prm[P_IMPLICIT] == 0.0:                                   # explicit Euler, as printed
+        Ht = H @ theta
+        for i in range(n):
+            theta[i] += dt * Linv[i] * (rhs[i] - Ht[i])
+        return
+    key = round(dt, 12)
+    if st[S_MINV_DT] != key:
+        M = np.eye(n)
+        for i in range(n):
+            for j in range(n):
+                M[i, j] += dt * Linv[i] * H[i, j]
+        Minv[:, :] = np.linalg.inv(M)
+        st[S_MINV_DT] = key
+    b = theta + dt * Linv * rhs
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += Minv[i, j] * b[j]
+        theta[i] = acc
+    if prm[P_N38] != 0.0:
+        theta[cm.I_N33] = 1.0                                    # exact (row is e_33 up to rounding)
+
+
+@njit
+def advance(t, z, st, prm, theta, rhs, Linv, H, Minv):
+    """Integrate to t (from the previous call) and read the measurement z (types.pack_measurement).
+
+    Returns (xi, v, euler, w, y, R): y is the pixel, or y_d while the feature is lost."""
+    if not math.isnan(st[S_T_PREV]):
+        dt = t - st[S_T_PREV]
+        if dt > 0.0:
+            integrate(dt, st, prm, theta, rhs, Linv, H, Minv)
+    st[S_T_PREV] = t
+    lost = z[14] < 0.5
+    st[S_LOST] = 1.0 if lost else 0.0
+    y = np.empty(2)
+    y[0], y[1] = (prm[P_YD_U], prm[P_YD_V]) if lost else (z[12], z[13])
+    euler = z[6:9]
+    return z[0:3], z[3:6], euler, z[9:12], y, euler_to_R(euler[0], euler[1], euler[2])
+
+
+@njit
+def report(out, ch, dy0, dy1, kappa, U1, U2, theta, G, W0, n_images, n38):
+    """Fill the diagnostics part of ``out`` (O_DY_U ...)."""
+    out[O_DY_U], out[O_DY_V] = dy0, dy1
+    out[O_D1] = ch.d1
+    out[O_D2] = math.sqrt(ch.d2[0] ** 2 + ch.d2[1] ** 2 + ch.d2[2] ** 2)
+    out[O_D3] = math.sqrt(ch.d3[0] ** 2 + ch.d3[1] ** 2 + ch.d3[2] ** 2)
+    out[O_D4] = math.sqrt(ch.d4[0] ** 2 + ch.d4[1] ** 2 + ch.d4[2] ** 2)
+    out[O_E3], out[O_E4], out[O_KAPPA], out[O_U1], out[O_U2] = ch.e3, ch.e4, kappa, U1, U2
+    nsq = theta @ theta
+    out[O_TH_NORM] = math.sqrt(nsq - 1.0 if n38 else nsq)       # |theta-hat| of the estimated entries
+    out[O_E_NORM] = math.sqrt(max(0.0, theta @ (G @ theta)))    # |stacked e_j|, eq. 35
+    if n_images > 0:
+        out[O_E1_U], out[O_E1_V] = W0[0] @ theta, W0[1] @ theta
+    else:
+        out[O_E1_U] = out[O_E1_V] = math.nan
+
+
+@njit
+def paper_step(t, z, st, prm, KK, I, Pinv, theta, rhs, Linv, H, Minv, G, W0, out):
+    """One control period of the paper's law (eqs. 8-37): integrate to t, write the command for
+    [t, t+h) and the diagnostics into ``out``; updates st, theta, rhs (Minv: its cache)."""
+    xi, v, euler, w, y, R = advance(t, z, st, prm, theta, rhs, Linv, H, Minv)
+    A = cm._interaction_matrix(theta, R, xi, y)                  # A-hat (eq. 6)
+    dy0, dy1 = y[0] - prm[P_YD_U], y[1] - prm[P_YD_V]            # eq. 30
+    # G[i] = K_i Dy for K1, K2, K1_rate, K2_rate; AG[c, i] = A(:, c) . G[i]
+    Gk = np.empty((4, 2))
+    for i in range(4):
+        for r in range(2):
+            Gk[i, r] = KK[2 * i + r, 0] * dy0 + KK[2 * i + r, 1] * dy1
+    AG = np.empty((6, 4))
+    for c in range(6):
+        for i in range(4):
+            AG[c, i] = A[0, c] * Gk[i, 0] + A[1, c] * Gk[i, 1]
+    sec = math.cos(euler[0]) / math.cos(euler[1])
+    img3 = _mv(R, (AG[4, 0], -AG[3, 0], AG[2, 0]))   # R A1^T K1 Dy, A1 = [A5, -A4, A3] (eq. 33)
+    img_yaw = sec * AG[5, 1]                         # cos(phi) sec(theta) A2^T K2 Dy, A2 = A6
+    img3r = _mv(R, (AG[4, 2], -AG[3, 2], AG[2, 2]))  # rate-mode image terms (K1_rate, K2_rate)
+    img_yawr = sec * AG[5, 3]
+    adapt = prm[P_ADAPT] != 0.0
+    kappa = U1 = U2 = c1 = n2 = 0.0
+    dU2 = np.zeros(theta.size)
+    if adapt:                                        # kappa = k3 |theta^T dU1| + k4 |dU2| (eqs. 31, 32)
+        nsq = theta @ theta - prm[P_FIXED_SQ]
+        U1, c1 = est.u1_coef(nsq, prm[P_ALPHA1], prm[P_BETA1])   # eq. 36: dU1 = c1 theta
+        if prm[P_U2_DET] != 0.0:
+            if math.isnan(st[S_D0]):
+                st[S_D0] = est.det_barrier(theta, R, xi, y, 1.0, 1.0)[2]
+            U2, dU2, _ = est.det_barrier(theta, R, xi, y, prm[P_U2_RHO], st[S_D0])
+            n2 = math.sqrt(dU2 @ dU2 - (dU2[cm.I_N33] ** 2 if prm[P_N38] != 0.0 else 0.0))
+        kappa = prm[P_K3] * abs(c1 * nsq) + prm[P_K4] * n2
+    ch = chain(xi, v, R, w, euler, st[S_U], st[S_DU], prm[P_M], prm[P_G], prm[P_Z_BAR],
+               prm[P_PSI_BAR], NO_REF)
+    ddu, _, tau = torque_law(ch, img3, img_yaw, kappa, I, Pinv, prm[P_C1], prm[P_C2])
+    wd, du_d = rate_law(ch, img3r, img_yawr)
+    st[S_DDU] = ddu
+    if prm[P_RATE_MODE] != 0.0:
+        st[S_DU] = du_d
+    if adapt:                                        # explicit part of eq. 37 on theta39
+        h = _mtv(R, ch.d4)                           # R^T delta4
+        Om = np.zeros((2, 6))                        # weights on A: cols A3, A4, A5, A6
+        for r in range(2):
+            gr = Gk[0, r]
+            Om[r, 2], Om[r, 3], Om[r, 4] = gr * h[2], -gr * h[1], gr * h[0]
+            Om[r, 5] = Gk[1, r] * (sec * ch.e4)
+        rhs[:] = cm._functional_A(Om, R, xi, y)      # Y_p^T o (eq. 37), sign: -(-)
+        d4 = ch.d4
+        o2 = d4[0] * d4[0] + d4[1] * d4[1] + d4[2] * d4[2] + ch.e4 * ch.e4   # |o|^2
+        for i in range(theta.size):
+            rhs[i] = rhs[i] - c1 * theta[i] * o2 - dU2[i] * o2
+        st[S_HAVE_RHS] = 1.0
+    out[O_U] = st[S_U]
+    out[O_TAU_X], out[O_TAU_Y], out[O_TAU_Z] = tau
+    out[O_WD_P], out[O_WD_Q], out[O_WD_R] = wd
+    report(out, ch, dy0, dy1, kappa, U1, U2, theta, G, W0, st[S_N_IMAGES], prm[P_N38] != 0.0)
 
 
 class PaperController:
-    """Adaptive IBVS of the paper.  See module docstring; cfg : ControllerConfig."""
+    """Adaptive IBVS of the paper.  See module docstring; cfg : ControllerConfig.
+
+    The per-step math runs in the compiled ``paper_step``; this object holds the state arrays
+    (``theta`` (39,), the scalar state ``_st`` indexed by S_*), the image store and the config.
+    """
+
+    _kernel = staticmethod(paper_step)
 
     def __init__(self, cfg: ControllerConfig):
         self.cfg = cfg
-        veh, g = cfg.vehicle, cfg.gains
-        self._m, self._g = veh.m, veh.g
-        self._I, self._Pinv = veh.I.tolist(), np.linalg.inv(veh.P).tolist()
-        self._c1, self._c2 = veh.c1, veh.c2
-        self._K1, self._K2 = np.asarray(g.K1, float), np.asarray(g.K2, float)
-        self._K1r, self._K2r = np.asarray(g.K1_rate, float), np.asarray(g.K2_rate, float)
-        self._KK = np.vstack([self._K1, self._K2, self._K1r, self._K2r])      # (8, 2)
-        eo = cfg.estimator
+        veh, g, tg, eo = cfg.vehicle, cfg.gains, cfg.targets, cfg.estimator
+        self._I = np.ascontiguousarray(veh.I, dtype=float)
+        self._Pinv = np.linalg.inv(veh.P)
+        self._KK = np.ascontiguousarray(np.vstack([g.K1, g.K2, g.K1_rate, g.K2_rate]), float)   # (8, 2)
         if cfg.variant == "ibvs-calibrated":
             cam = cfg.true_camera
             if cam is None:
                 raise ValueError("ibvs-calibrated needs cfg.true_camera")
             theta0_39 = cm.theta_from_N(cam.N(True), cam.feature)
-            self.adapt = False
+            adapt = False
         else:
             if cfg.theta0 is None:
                 raise ValueError(f"variant {cfg.variant!r} needs cfg.theta0")
             theta0_39 = cm.to39(cfg.theta0)
-            self.adapt = cfg.variant == "paper"
+            adapt = cfg.variant == "paper"
             if np.asarray(cfg.theta0).size != eo.n_params:
                 raise ValueError(f"theta0 has {np.asarray(cfg.theta0).size} entries but "
                                  f"estimator.n_params = {eo.n_params}")
+        if eo.u2 not in ("none", "det_barrier"):
+            raise ValueError(f"unknown u2 {eo.u2!r}")
         self.n_params = np.asarray(cfg.theta0).size if cfg.theta0 is not None else 38
-        if self.n_params == 39:
-            self._free = np.arange(39)
-        else:
-            self._free = cm.FREE38
+        self._free = np.arange(39) if self.n_params == 39 else cm.FREE38
         self._theta0_39 = theta0_39
         self._set_Linv(est.lambda_inverse(eo, theta0_39[self._free]))
         self.store = est.ImageStore(g.K5, eo.n_images, eo.image_period, eo.image_policy)
+        n38 = self.n_params == 38
+        prm = np.zeros(N_PARAM)
+        prm[[P_M, P_G, P_C1, P_C2]] = veh.m, veh.g, veh.c1, veh.c2
+        prm[[P_Z_BAR, P_PSI_BAR, P_YD_U, P_YD_V]] = tg.z_bar, tg.psi_bar, *tg.y_d
+        prm[[P_K3, P_K4, P_ALPHA1, P_BETA1]] = g.k3, g.k4, g.alpha1, g.beta1
+        prm[P_ADAPT] = adapt
+        prm[[P_FIXED_SQ, P_RATE_MODE, P_U2_DET, P_U2_RHO, P_IMPLICIT, P_N38]] = (
+            1.0 if n38 else 0.0, cfg.mode == "rate", eo.u2 == "det_barrier", eo.u2_rho,
+            eo.integrator != "euler", n38)
+        self._prm = prm
         self.reset()
+
+    @property
+    def adapt(self) -> bool:
+        """Whether theta-hat is adapted (eq. 37)."""
+        return bool(self._prm[P_ADAPT])
+
+    @adapt.setter
+    def adapt(self, on: bool):
+        self._prm[P_ADAPT] = bool(on)
 
     # ------------------------------------------------------------------ state
     def reset(self):
         """Back to the state before the first call."""
         self.theta = self._theta0_39.copy()
-        self.t_prev = None
-        self.u = self._m * self._g
-        self.du = 0.0
-        self.ddu = 0.0
-        self._thdot = None                     # explicit part of Lambda theta' (39,)
-        self.feature_lost = False
-        self._D0 = None
-        self._cache_key = None
+        self._st = np.full(N_STATE, math.nan)
+        self._st[[S_U, S_DU, S_DDU, S_HAVE_RHS, S_LOST, S_N_IMAGES]] = (
+            self.cfg.vehicle.m * self.cfg.vehicle.g, 0, 0, 0, 0, 0)
+        self._rhs = np.zeros(39)                # explicit part of Lambda theta' (39,)
+        self._Minv = np.zeros((39, 39))
+        self._z = np.zeros(15)
+        self._out = np.full(N_OUT, math.nan)
+        self._W0 = np.zeros((2, 39))
         self.store.reset()
-        self._diag = ()
-
-    def _integrate(self, dt: float):
-        if self.cfg.mode == "rate":
-            self.u += self.du * dt             # u' = u'_d (first-order extension, rate mode)
-        else:
-            self.u += self.du * dt + 0.5 * self.ddu * dt * dt   # eq. 19, u'' held over dt
-            self.du += self.ddu * dt
-        if self.adapt and self._thdot is not None:
-            self._integrate_theta(dt)
+        th = self.theta[self._free]
+        self._out[O_TH_NORM], self._out[O_E_NORM] = math.sqrt(th @ th), 0.0
+        self._args = None               # the kernel's arguments after (t, z), built on first use
 
     def _set_Linv(self, linv_free):
         """Diagonal of Lambda^-1 on the full 39-vector; 0 on n33 when it is fixed (38 params),
@@ -95,106 +265,50 @@ class PaperController:
         self._Linv = np.zeros(39)
         self._Linv[self._free] = linv_free
 
-    def _integrate_theta(self, dt: float):
-        """eq. 37 over dt: explicit for the Y_p^T o and potential terms (self._thdot, computed at
-        the previous call), backward Euler for the stiff sum_j W_j^T K5 e_j = H39 theta39 (the
-        38-parameter offset is the n33 column of H39, kept exactly since theta39[n33] = 1)."""
-        L = self._Linv
-        if not self.store.Ws:
-            self.theta += dt * L * self._thdot
-            return
-        if self.cfg.estimator.integrator == "euler":
-            self.theta += dt * L * (self._thdot - self.store.H @ self.theta)
-            return
-        key = (round(dt, 12), self.store.version)
-        if key != self._cache_key:                            # backward Euler on the stiff part
-            self._Minv = np.linalg.inv(np.eye(39) + dt * L[:, None] * self.store.H)
-            self._cache_key = key
-        self.theta = self._Minv @ (self.theta + dt * L * self._thdot)
-        if self.n_params == 38:
-            self.theta[cm.I_N33] = 1.0                        # exact (row is e_33 up to rounding)
+    u = property(lambda s: s._st[S_U], lambda s, x: s._st.__setitem__(S_U, x),
+                 doc="Thrust state u, N (eq. 19).")
+    du = property(lambda s: s._st[S_DU], lambda s, x: s._st.__setitem__(S_DU, x),
+                  doc="u', N/s.")
+    ddu = property(lambda s: s._st[S_DDU], doc="u'' of the last step, N/s^2 (held over the period).")
+    t_prev = property(lambda s: None if math.isnan(s._st[S_T_PREV]) else s._st[S_T_PREV],
+                      doc="Time of the last call, s (None before the first).")
+    feature_lost = property(lambda s: bool(s._st[S_LOST]),
+                            doc="Whether the last measurement had no pixel.")
 
     # ------------------------------------------------------------------ step
-    def _read(self, t: float, meas: Measurement):
-        """Integrate to t and unpack the measurement (shared by the variants)."""
-        if self.t_prev is not None:
-            dt = t - self.t_prev
-            if dt > 0.0:
-                self._integrate(dt)
-        self.t_prev = t
-        self.feature_lost = meas.pixel is None
-        y = self.cfg.targets.y_d if self.feature_lost else np.asarray(meas.pixel, float)
-        euler = np.asarray(meas.euler, float)
-        Rl = euler_to_R_list(*euler.tolist())
-        return (np.asarray(meas.pos_ned, float), np.asarray(meas.vel_ned, float), euler,
-                np.asarray(meas.rates_body, float), y, Rl, np.array(Rl))
+    def _store_image(self, t: float, z) -> None:
+        """Store the measured image at t if one is due (eq. 35), after the step's law: it enters
+        theta-hat's update from the next period on (the implicit update's cache is dropped) and
+        the trace of this one."""
+        if self.adapt and z[14] >= 0.5 and self.store.due(t):
+            R = euler_to_R(z[6], z[7], z[8])
+            if self.store.maybe_store(t, R, z[0:3].copy(), z[12:14].copy()):
+                self._st[S_MINV_DT] = math.nan
+                self._st[S_N_IMAGES] = len(self.store.Ws)
+                self._W0[:] = self.store.Ws[0]
+                e1 = self._W0 @ self.theta
+                self._out[O_E_NORM] = self.store.e_norm(self.theta)
+                self._out[O_E1_U], self._out[O_E1_V] = e1
 
-    def _kappa(self, R, xi, y):
-        """kappa = k3 |theta^T dU1| + k4 |dU2| (eqs. 31, 32), U1 (eq. 36), U2 (option)."""
-        gs, eo = self.cfg.gains, self.cfg.estimator
-        U1, dU1, th_dU1 = est.U1_and_grad(self.theta, gs.alpha1, gs.beta1,
-                                          1.0 if self.n_params == 38 else 0.0)   # eq. 36
-        U2, dU2, n2 = 0.0, None, 0.0
-        if eo.u2 == "det_barrier":
-            if self._D0 is None:
-                _, _, self._D0 = est.det_barrier(self.theta, R, xi, y, 1.0, 1.0)
-            U2, g39, _ = est.det_barrier(self.theta, R, xi, y, eo.u2_rho, self._D0)
-            dU2 = g39                                         # n33 entry masked by Lambda^-1
-            g_free = g39[self._free]                          # norm over the estimated entries
-            n2 = float(np.sqrt(g_free @ g_free))
-        elif eo.u2 != "none":
-            raise ValueError(f"unknown u2 {eo.u2!r}")
-        return gs.k3 * abs(th_dU1) + gs.k4 * n2, U1, dU1, U2, dU2
+    def _kernel_args(self) -> tuple:
+        """The kernel's arguments after (t, z): the state and parameter arrays (updated in place)."""
+        return (self._st, self._prm, self._KK, self._I, self._Pinv, self.theta, self._rhs,
+                self._Linv, self.store.H, self._Minv, self.store.G, self._W0, self._out)
 
     def step(self, t: float, meas: Measurement) -> Command:
         """One control period: integrate the states to t, return the command for [t, t+h)."""
-        xi, v, euler, w, y, Rl, R = self._read(t, meas)
-        if self.adapt and meas.pixel is not None and self.store.maybe_store(t, R, xi, y):
-            self._cache_key = None
-        A = cm.interaction_matrix(self.theta, R, xi, y)               # A-hat (eq. 6)
-        dy = y - self.cfg.targets.y_d                                 # eq. 30
-        G = (self._KK @ dy).reshape(4, 2)                             # K1, K2, K1r, K2r times Dy
-        g1, g2 = G[0], G[1]
-        AG = (A.T @ G.T).tolist()               # AG[c][i] = A(:, c+1) . G[i], (6, 4)
-        c3, c4, c5, c6 = AG[2], AG[3], AG[4], AG[5]
-        sec = math.cos(euler[0]) / math.cos(euler[1])
-        img3 = _mv(Rl, (c5[0], -c4[0], c3[0]))  # R A1^T K1 Dy, A1 = [A5, -A4, A3] (eq. 33)
-        img_yaw = sec * c6[1]                   # cos(phi) sec(theta) A2^T K2 Dy, A2 = A6
-        img3r = _mv(Rl, (c5[2], -c4[2], c3[2]))  # rate-mode image terms (K1_rate, K2_rate)
-        img_yawr = sec * c6[3]
-        if self.adapt:
-            kappa, U1, dU1, U2, dU2 = self._kappa(R, xi, y)
-        else:
-            kappa, U1, dU1, U2, dU2 = 0.0, 0.0, None, 0.0, None
-        tg = self.cfg.targets
-        ch = Chain(xi, v, Rl, w, euler, self.u, self.du, self._m, self._g, tg.z_bar, tg.psi_bar)
-        ddu, tt, tau = torque_law(ch, img3, img_yaw, kappa, self._I, self._Pinv, self._c1,
-                                  self._c2)
-        wd, du_d = rate_law(ch, img3r, img_yawr)
-        self.ddu = ddu
-        if self.cfg.mode == "rate":
-            self.du = du_d
-        if self.adapt:
-            self._thdot = self._estimator_rhs(R, xi, y, sec, ch, g1, g2, dU1, dU2)
-        self._diag = (dy, ch, kappa, U1, U2)
-        return Command(u=float(self.u), tau=tau, rates_sp=wd)
+        return self.step_packed(t, pack_measurement(meas, self._z))
 
-    def _estimator_rhs(self, R, xi, y, sec, ch, g1, g2, dU1, dU2):
-        """Explicit part of eq. 37 on theta39 (the e_j term is added in _integrate_theta)."""
-        h = _mtv(ch.R, ch.d4)                                 # R^T delta4
-        Om = np.empty((2, 6))                                 # weights on A: cols A3, A4, A5, A6
-        Om[:, :2] = 0.0
-        Om[:, 2:5] = np.multiply.outer(g1, (h[2], -h[1], h[0]))
-        Om[:, 5] = g2 * (sec * ch.e4)
-        rhs = cm.functional_A(Om, R, xi, y)                   # Y_p^T o (eq. 37), sign: -(-)
-        if dU1 is not None or dU2 is not None:
-            d4 = ch.d4
-            o2 = d4[0] * d4[0] + d4[1] * d4[1] + d4[2] * d4[2] + ch.e4 * ch.e4   # |o|^2
-            if dU1 is not None:
-                rhs = rhs - dU1 * o2
-            if dU2 is not None:
-                rhs = rhs - dU2 * o2
-        return rhs
+    def step_packed(self, t: float, z: np.ndarray) -> Command:
+        """``step`` for a measurement already packed as z (15,) float64 (types.MEASUREMENT_LAYOUT:
+        the loops' fast path, no Measurement object)."""
+        if self._args is None:
+            self._args = self._kernel_args()
+        self._kernel(float(t), z, *self._args)
+        self._store_image(t, z)
+        o = self._out
+        return Command(u=float(o[O_U]), tau=o[O_TAU_X:O_TAU_Z + 1].copy(),
+                       rates_sp=o[O_WD_P:O_WD_R + 1].copy())
 
     # ------------------------------------------------------------------ diagnostics
     def trace(self) -> tuple[float, float, float, float]:
@@ -202,9 +316,8 @@ class PaperController:
 
         Returns (theta_hat_norm, e_norm px m, e1_u, e1_v); e1 is NaN before the first stored image.
         """
-        th = self.theta[self._free]
-        e1 = self.store.Ws[0] @ self.theta if self.store.Ws else (math.nan, math.nan)
-        return (math.sqrt(float(th @ th)), self.store.e_norm(self.theta), float(e1[0]), float(e1[1]))
+        o = self._out
+        return (float(o[O_TH_NORM]), float(o[O_E_NORM]), float(o[O_E1_U]), float(o[O_E1_V]))
 
     def diagnostics(self) -> dict:
         """State for logging.
@@ -219,11 +332,10 @@ class PaperController:
                    e_norm=self.store.e_norm(self.theta), n_images=len(self.store.Ws),
                    e1=(self.store.Ws[0] @ self.theta if self.store.Ws else None),
                    u=float(self.u), du=float(self.du), ddu=float(self.ddu))
-        if self._diag:
-            dy, ch, kappa, U1, U2 = self._diag[:5]
-            out.update(image_error_px=float(np.linalg.norm(dy)), delta1=float(ch.d1),
-                       delta2_norm=float(np.linalg.norm(ch.d2)),
-                       delta3_norm=float(np.linalg.norm(ch.d3)),
-                       delta4_norm=float(np.linalg.norm(ch.d4)), eps3=float(ch.e3),
-                       eps4=float(ch.e4), kappa=float(kappa), U1=float(U1), U2=float(U2))
+        if self.t_prev is not None:
+            o = self._out
+            out.update(image_error_px=math.hypot(o[O_DY_U], o[O_DY_V]), delta1=float(o[O_D1]),
+                       delta2_norm=float(o[O_D2]), delta3_norm=float(o[O_D3]),
+                       delta4_norm=float(o[O_D4]), eps3=float(o[O_E3]), eps4=float(o[O_E4]),
+                       kappa=float(o[O_KAPPA]), U1=float(o[O_U1]), U2=float(o[O_U2]))
         return out

@@ -45,15 +45,25 @@ image term at the torque stage to cancel).
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 
 from . import estimator as est
-from .backstepping import Chain, _mtv, _mv, euler_to_R_list, rate_law, torque_law
-from .paper import PaperController
-from .types import Command, Measurement
+from .backstepping import _mtv, _mv, chain, euler_to_R, rate_law, torque_law
+from .jit import njit
+from .paper import (N_OUT, O_TAU_X, O_TAU_Y, O_TAU_Z, O_U, O_WD_P, O_WD_Q, O_WD_R, P_ADAPT, P_C1,
+                    P_C2, P_G, P_M, P_N38, P_PSI_BAR, P_RATE_MODE, P_YD_U, P_YD_V, P_Z_BAR, S_DDU,
+                    S_DU, S_HAVE_RHS, S_LOST, S_N_IMAGES, S_T_PREV, S_U, PaperController, advance, report)
 
-_Z3 = np.zeros(3)
+# Scalar state of the variant, ``RobustController._rs``: the PI integral (px s), the last virtual
+# image error (px) and whether it may integrate, the last measured tilt and the reference tilt
+# the de-rotation is relative to (rad; NaN when it does not track).
+R_IE_U, R_IE_V, R_E_U, R_E_V, R_E_INTEGRATES, R_TILT_PHI, R_TILT_THETA, R_REF_PHI, R_REF_THETA = range(9)
+# Its parameters, ``RobustController._rprm`` (RobustOptions; TRACKS = derotate and track_s > 0).
+Q_K_IMG, Q_V_MAX, Q_FILTER_W, Q_DEROTATE, Q_TI, Q_TRACK_S, Q_GATE, Q_TRACKS = range(8)
+# Its extra outputs: the virtual pixel y_v (px) and the velocity reference r (NED, m/s).
+O_YV_U, O_YV_V, O_R_N, O_R_E, O_R_D = range(N_OUT, N_OUT + 5)
 
 
 def cfg_tracks(cfg) -> bool:
@@ -61,129 +71,170 @@ def cfg_tracks(cfg) -> bool:
     return cfg.robust.derotate and cfg.robust.derotate_track_s > 0.0
 
 
+@njit
+def integrate_reference(dt, f, rs, rprm, lost):
+    """Over dt: the reference filter f = rows (r_f, r_f', r_f'', r_f''') exactly for a held
+    r_f'''; the PI integral and the reference tilt, both only near the goal (bias_gate_px) and
+    the tilt only while the feature was in view."""
+    h2 = 0.5 * dt * dt
+    for i in range(3):
+        f[0, i] += dt * f[1, i] + h2 * f[2, i]
+        f[1, i] += dt * f[2, i]
+        f[2, i] += dt * f[3, i]
+    near = math.hypot(rs[R_E_U], rs[R_E_V]) < rprm[Q_GATE]
+    if rprm[Q_TI] > 0.0 and rs[R_E_INTEGRATES] != 0.0 and near:
+        rs[R_IE_U] += dt * rs[R_E_U]
+        rs[R_IE_V] += dt * rs[R_E_V]
+    if rprm[Q_TRACK_S] > 0.0 and rprm[Q_TRACKS] != 0.0 and near and not lost:
+        a = min(1.0, dt / rprm[Q_TRACK_S])
+        rs[R_REF_PHI] += a * (rs[R_TILT_PHI] - rs[R_REF_PHI])
+        rs[R_REF_THETA] += a * (rs[R_TILT_THETA] - rs[R_REF_THETA])
+
+
+@njit
+def _inv3(M):
+    """Inverse of a 3x3 matrix by its adjugate."""
+    a, b, c = M[0, 0], M[0, 1], M[0, 2]
+    d, e, f = M[1, 0], M[1, 1], M[1, 2]
+    g, h, i = M[2, 0], M[2, 1], M[2, 2]
+    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * A + b * B + c * C
+    out = np.empty((3, 3))
+    out[0, 0], out[0, 1], out[0, 2] = A / det, (c * h - b * i) / det, (b * f - c * e) / det
+    out[1, 0], out[1, 1], out[1, 2] = B / det, (a * i - c * g) / det, (c * d - a * f) / det
+    out[2, 0], out[2, 1], out[2, 2] = C / det, (b * g - a * h) / det, (a * e - b * d) / det
+    return out
+
+
+@njit
+def reference(theta, R, xi, y, psi, yd0, yd1, rs, rprm):
+    """Velocity reference r (3-tuple, NED, m/s) and the virtual pixel y_v (2-tuple, px) of the
+    module docstring; records the virtual image error in rs."""
+    N = theta[27:].reshape(3, 4)
+    N3 = np.ascontiguousarray(N[:, :3])
+    cp, sp = math.cos(psi), math.sin(psi)
+    Rp = euler_to_R(0.0, 0.0, psi)                                # Rz(psi)
+    if rprm[Q_DEROTATE] != 0.0:
+        q = _mv(_inv3(N3), (y[0], y[1], 1.0))                     # N3^-1 [y; 1]
+        q = _mtv(Rp, _mv(R, q))                                   # R_tilt = Rz^T R
+        if rprm[Q_TRACKS] != 0.0:                                 # relative to the reference tilt
+            q = _mtv(euler_to_R(rs[R_REF_PHI], rs[R_REF_THETA], 0.0), q)
+        hv = _mv(N3, q)
+        yv0, yv1 = hv[0] / hv[2], hv[1] / hv[2]
+    else:
+        yv0, yv1 = y[0], y[1]
+    # eq. 6 at the virtual level camera, v_x, v_y columns: A_t = -(N[:2, :2] - y_v n3[:2])
+    a00, a01 = -(N[0, 0] - yv0 * N[2, 0]), -(N[0, 1] - yv0 * N[2, 1])
+    a10, a11 = -(N[1, 0] - yv1 * N[2, 0]), -(N[1, 1] - yv1 * N[2, 1])
+    # virtual-camera depth cz_hat = n3^T [Rz^T (x - xi); 1] from the products (eq. 7)
+    cz = N[2, 3]
+    for a in range(3):                                            # theta[18 + 3 a + l] = n_3a x_l
+        cz += (Rp[0, a] * theta[18 + 3 * a] + Rp[1, a] * theta[19 + 3 * a]
+               + Rp[2, a] * theta[20 + 3 * a]
+               - N[2, a] * (Rp[0, a] * xi[0] + Rp[1, a] * xi[1] + Rp[2, a] * xi[2]))
+    e0, e1 = yv0 - yd0, yv1 - yd1
+    rs[R_E_U], rs[R_E_V] = e0, e1
+    if rprm[Q_TI] > 0.0:                                          # PI image loop
+        e0, e1 = e0 + rs[R_IE_U] / rprm[Q_TI], e1 + rs[R_IE_V] / rprm[Q_TI]
+    g = -rprm[Q_K_IMG] * cz / (a00 * a11 - a01 * a10)
+    r0, r1 = g * (a11 * e0 - a01 * e1), g * (-a10 * e0 + a00 * e1)
+    spd = math.hypot(r0, r1)
+    vmax = rprm[Q_V_MAX]
+    rs[R_E_INTEGRATES] = 1.0 if spd <= vmax else 0.0             # anti-windup: not while saturated
+    if spd > vmax:
+        r0, r1 = r0 * vmax / spd, r1 * vmax / spd
+    return (cp * r0 - sp * r1, sp * r0 + cp * r1, 0.0), (yv0, yv1)
+
+
+@njit
+def robust_step(t, z, st, prm, KK, I, Pinv, theta, rhs, Linv, H, Minv, G, W0, out, f, rs, rprm):
+    """One control period of the robust variant (module docstring); the arguments are
+    paper.paper_step's plus f (4, 3) the reference filter, rs and rprm (R_*, Q_*)."""
+    if not math.isnan(st[S_T_PREV]) and t - st[S_T_PREV] > 0.0:
+        integrate_reference(t - st[S_T_PREV], f, rs, rprm, st[S_LOST] != 0.0)
+    xi, v, euler, w, y, R = advance(t, z, st, prm, theta, rhs, Linv, H, Minv)
+    if rprm[Q_TRACKS] != 0.0:
+        rs[R_TILT_PHI], rs[R_TILT_THETA] = euler[0], euler[1]
+    r, yv = reference(theta, R, xi, y, euler[2], prm[P_YD_U], prm[P_YD_V], rs, rprm)
+    if st[S_LOST] != 0.0:                                         # hold: zero velocity reference
+        r = (0.0, 0.0, 0.0)
+        rs[R_E_INTEGRATES] = 0.0
+    wf = rprm[Q_FILTER_W]
+    w3, w2 = wf ** 3, 3.0 * wf * wf
+    for i in range(3):
+        f[3, i] = w3 * (r[i] - f[0, i]) - w2 * f[1, i] - 3.0 * wf * f[2, i]
+    ch = chain(xi, v, R, w, euler, st[S_U], st[S_DU], prm[P_M], prm[P_G], prm[P_Z_BAR],
+               prm[P_PSI_BAR], f)
+    zero = (0.0, 0.0, 0.0)
+    ddu, _, tau = torque_law(ch, zero, 0.0, 0.0, I, Pinv, prm[P_C1], prm[P_C2])
+    wd, du_d = rate_law(ch, zero, 0.0)
+    st[S_DDU] = ddu
+    if prm[P_RATE_MODE] != 0.0:
+        st[S_DU] = du_d
+    if prm[P_ADAPT] != 0.0:
+        rhs[:] = 0.0                                              # only the e_j term (implicit)
+        st[S_HAVE_RHS] = 1.0
+    out[O_U] = st[S_U]
+    out[O_TAU_X], out[O_TAU_Y], out[O_TAU_Z] = tau
+    out[O_WD_P], out[O_WD_Q], out[O_WD_R] = wd
+    report(out, ch, y[0] - prm[P_YD_U], y[1] - prm[P_YD_V], 0.0, 0.0, 0.0, theta, G, W0,
+           st[S_N_IMAGES], prm[P_N38] != 0.0)
+    out[O_YV_U], out[O_YV_V] = yv
+    out[O_R_N], out[O_R_E], out[O_R_D] = r
+
+
 class RobustController(PaperController):
     """The robust variant (module docstring).  cfg : ControllerConfig with variant "robust"."""
 
+    _kernel = staticmethod(robust_step)
+
     def __init__(self, cfg):
         super().__init__(cfg)
-        self.adapt = bool(cfg.robust.adapt)
+        ro = cfg.robust
+        self.adapt = bool(ro.adapt)
         if self.adapt:
-            from dataclasses import replace
             self._set_Linv(est.lambda_inverse(replace(cfg.estimator, lambda_mode="per_parameter"),
                                               self._theta0_39[self._free]))
+        self._rprm = np.array([ro.k_img, ro.v_max, ro.filter_w, ro.derotate, ro.image_integral_s,
+                               ro.derotate_track_s, ro.bias_gate_px, cfg_tracks(cfg)], float)
 
     def reset(self):
         super().reset()
-        self.f = [(0.0, 0.0, 0.0)] * 3                      # r_f, r_f', r_f'' (NED, floats)
-        self.f3 = (0.0, 0.0, 0.0)
-        self._cam_version = None
-        self.ie = (0.0, 0.0)            # integral of the virtual image error, px s (image_integral_s)
-        self._e = (math.inf, math.inf)  # the last virtual image error, px, and whether it may integrate
-        self._e_integrates = False
-        self._tilt = (0.0, 0.0)         # the last measured roll, pitch, rad
-        #: (phi, theta) the de-rotation is relative to, rad: level until the final approach
-        self.tilt_ref = (0.0, 0.0) if cfg_tracks(self.cfg) else None
+        self._out = np.concatenate([self._out, np.full(5, math.nan)])
+        self._f = np.zeros((4, 3))       # rows r_f, r_f', r_f'', r_f''' (NED)
+        ref = 0.0 if cfg_tracks(self.cfg) else math.nan   # level until the final approach
+        self._rs = np.array([0.0, 0.0, math.inf, math.inf, 0.0, 0.0, 0.0, ref, ref])
 
-    def _integrate(self, dt: float):
-        super()._integrate(dt)
-        f0, f1, f2 = self.f
-        f3, h2 = self.f3, 0.5 * dt * dt
-        self.f = [tuple(f0[i] + dt * f1[i] + h2 * f2[i] for i in range(3)),
-                  tuple(f1[i] + dt * f2[i] for i in range(3)),
-                  tuple(f2[i] + dt * f3[i] for i in range(3))]
-        if self.adapt:
-            self._cam_version = None
-        ro = self.cfg.robust
-        near = math.hypot(*self._e) < ro.bias_gate_px
-        if ro.image_integral_s > 0.0 and self._e_integrates and near:
-            self.ie = (self.ie[0] + dt * self._e[0], self.ie[1] + dt * self._e[1])
-        if ro.derotate_track_s > 0.0 and near and not self.feature_lost:
-            a = min(1.0, dt / ro.derotate_track_s)
-            self.tilt_ref = tuple(r + a * (m - r) for r, m in zip(self.tilt_ref, self._tilt))
+    def _kernel_args(self):
+        return super()._kernel_args() + (self._f, self._rs, self._rprm)
 
-    def _camera_lists(self):
-        """N-hat pieces as nested float lists, recomputed only when theta-hat changes."""
-        if self._cam_version is None:
-            N = self.theta[27:].reshape(3, 4)
-            self._N = N.tolist()
-            self._N3 = N[:, :3].tolist()
-            self._N3inv = np.linalg.inv(N[:, :3]).tolist()
-            self._Q3 = self.theta[18:27].reshape(3, 3).tolist()     # Q[2, a, l] = n_3a x_l
-            self._cam_version = 1
+    @property
+    def f(self) -> list:
+        """The reference filter's states [r_f, r_f', r_f''] (each (3,) NED; assignable)."""
+        return [self._f[0].copy(), self._f[1].copy(), self._f[2].copy()]
 
-    def _reference(self, Rl, xi, y, psi):
-        """Velocity reference r (3,) NED m/s and the virtual pixel y_v (2,) (module doc)."""
-        ro = self.cfg.robust
-        self._camera_lists()
-        N, N3, Q3 = self._N, self._N3, self._Q3
-        cp, sp = math.cos(psi), math.sin(psi)
-        Rp = ((cp, -sp, 0.0), (sp, cp, 0.0), (0.0, 0.0, 1.0))         # Rz(psi)
-        y0, y1 = float(y[0]), float(y[1])
-        if ro.derotate:
-            q = _mv(self._N3inv, (y0, y1, 1.0))                       # N3^-1 [y; 1]
-            q = _mtv(Rp, _mv(Rl, q))                                  # R_tilt = Rz^T R
-            if self.tilt_ref is not None:                             # relative to the reference tilt
-                q = _mtv(euler_to_R_list(self.tilt_ref[0], self.tilt_ref[1], 0.0), q)
-            hv = _mv(N3, q)
-            yv0, yv1 = hv[0] / hv[2], hv[1] / hv[2]
-        else:
-            yv0, yv1 = y0, y1
-        # eq. 6 at the virtual level camera, v_x, v_y columns: A_t = -(N[:2, :2] - y_v n3[:2])
-        a00, a01 = -(N[0][0] - yv0 * N[2][0]), -(N[0][1] - yv0 * N[2][1])
-        a10, a11 = -(N[1][0] - yv1 * N[2][0]), -(N[1][1] - yv1 * N[2][1])
-        # virtual-camera depth cz_hat = n3^T [Rz^T (x - xi); 1] from the products (eq. 7)
-        x0, x1, x2 = float(xi[0]), float(xi[1]), float(xi[2])
-        cz = N[2][3]
-        for a in range(3):
-            cz += Rp[0][a] * Q3[a][0] + Rp[1][a] * Q3[a][1] + Rp[2][a] * Q3[a][2] - N[2][a] * (
-                Rp[0][a] * x0 + Rp[1][a] * x1 + Rp[2][a] * x2)
-        yd = self.cfg.targets.y_d
-        e0, e1 = yv0 - float(yd[0]), yv1 - float(yd[1])
-        self._e = (e0, e1)
-        if ro.image_integral_s > 0.0:                                 # PI image loop
-            e0, e1 = e0 + self.ie[0] / ro.image_integral_s, e1 + self.ie[1] / ro.image_integral_s
-        g = -ro.k_img * cz / (a00 * a11 - a01 * a10)
-        r0, r1 = g * (a11 * e0 - a01 * e1), g * (-a10 * e0 + a00 * e1)
-        spd = math.hypot(r0, r1)
-        self._e_integrates = spd <= ro.v_max                          # anti-windup: not while saturated
-        if spd > ro.v_max:
-            r0, r1 = r0 * ro.v_max / spd, r1 * ro.v_max / spd
-        return (cp * r0 - sp * r1, sp * r0 + cp * r1, 0.0), (yv0, yv1)
+    @f.setter
+    def f(self, rows):
+        self._f[0:3] = np.asarray(rows, float)
 
-    def step(self, t: float, meas: Measurement) -> Command:
-        """One control period (see PaperController.step)."""
-        xi, v, euler, w, y, Rl, R = self._read(t, meas)
-        if self.tilt_ref is not None:
-            self._tilt = (float(euler[0]), float(euler[1]))
-        if self.adapt and meas.pixel is not None and self.store.maybe_store(t, R, xi, y):
-            self._cache_key = None
-        r, yv = self._reference(Rl, xi, y, float(euler[2]))
-        if self.feature_lost:                                 # hold: zero velocity reference
-            r = (0.0, 0.0, 0.0)
-            self._e_integrates = False
-        wf = self.cfg.robust.filter_w
-        w3, w2 = wf ** 3, 3.0 * wf * wf
-        f0, f1, f2 = self.f
-        self.f3 = tuple(w3 * (r[i] - f0[i]) - w2 * f1[i] - 3.0 * wf * f2[i] for i in range(3))
-        tg = self.cfg.targets
-        ch = Chain(xi, v, Rl, w, euler, self.u, self.du, self._m, self._g, tg.z_bar, tg.psi_bar,
-                   ref=(f0, f1, f2, self.f3))
-        ddu, tt, tau = torque_law(ch, _Z3, 0.0, 0.0, self._I, self._Pinv, self._c1, self._c2)
-        wd, du_d = rate_law(ch, _Z3, 0.0)
-        self.ddu = ddu
-        if self.cfg.mode == "rate":
-            self.du = du_d
-        if self.adapt:
-            self._thdot = np.zeros(39)                        # only the e_j term (implicit)
-        self._diag = (y - tg.y_d, ch, 0.0, 0.0, 0.0, np.array(yv), np.array(r))
-        return Command(u=float(self.u), tau=tau, rates_sp=wd)
+    f3 = property(lambda s: s._f[3].copy(), doc="r_f''' of the last step (3,), NED.")
+    ie = property(lambda s: (s._rs[R_IE_U], s._rs[R_IE_V]),
+                  doc="Integral of the virtual image error, px s (image_integral_s).")
+
+    @property
+    def tilt_ref(self):
+        """(phi, theta) rad the de-rotation is relative to; None when it does not track."""
+        if math.isnan(self._rs[R_REF_PHI]):
+            return None
+        return (float(self._rs[R_REF_PHI]), float(self._rs[R_REF_THETA]))
 
     def diagnostics(self) -> dict:
         """PaperController.diagnostics plus the virtual pixel y_v and the velocity reference."""
         out = super().diagnostics()
-        if self._diag:
-            out["virtual_pixel"] = self._diag[5].copy()
-            out["velocity_ref_ned"] = self._diag[6].copy()
-            out["virtual_image_error_px"] = float(np.linalg.norm(self._diag[5] -
-                                                                 self.cfg.targets.y_d))
+        if self.t_prev is not None:
+            o = self._out
+            yv = o[O_YV_U:O_YV_V + 1].copy()
+            out["virtual_pixel"] = yv
+            out["velocity_ref_ned"] = o[O_R_N:O_R_D + 1].copy()
+            out["virtual_image_error_px"] = float(np.linalg.norm(yv - self.cfg.targets.y_d))
         return out

@@ -4,6 +4,7 @@ Frames: inertial NED (z down), body FRD; Euler angles ZYX (phi roll, theta pitch
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,3 +55,24 @@ class Command:
     u: float
     tau: np.ndarray
     rates_sp: np.ndarray
+
+
+#: Layout of the packed measurement vector z (15,) the compiled controller reads:
+#: pos_ned 0:3, vel_ned 3:6, euler 6:9, rates_body 9:12, pixel 12:14, visible 14 (1.0 / 0.0).
+MEASUREMENT_LAYOUT = ("x", "y", "z", "vx", "vy", "vz", "phi", "theta", "psi", "p", "q", "r",
+                      "img_u", "img_v", "visible")
+
+
+def pack_measurement(meas: Measurement, z: np.ndarray) -> np.ndarray:
+    """Write ``meas`` into z (15,) in MEASUREMENT_LAYOUT order (pixel NaN when not visible)."""
+    z[0:3] = meas.pos_ned
+    z[3:6] = meas.vel_ned
+    z[6:9] = meas.euler
+    z[9:12] = meas.rates_body
+    if meas.pixel is None:
+        z[12] = z[13] = math.nan
+        z[14] = 0.0
+    else:
+        z[12:14] = meas.pixel
+        z[14] = 1.0
+    return z

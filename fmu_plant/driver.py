@@ -248,6 +248,11 @@ class Plant:
         self._n_bout = c_size_t(len(bool_out))
         self._one_vr = (c_uint * 1)()
         self._one_buf = (c_double * 1)()
+        #: names of output_vector()'s entries: the Real outputs, then the Boolean ones as 0.0/1.0
+        self.output_vector_names = tuple(real_out) + tuple(bool_out)
+        self._vec = np.zeros(len(real_out) + len(bool_out))
+        self._vec_ptr = self._vec.ctypes.data_as(POINTER(c_double))
+        self._n_real = len(real_out)
         self._one_ibuf = (bool_t * 1)()
         self._n1 = c_size_t(1)
         nx = len(STATE_NAMES)
@@ -374,6 +379,22 @@ class Plant:
         for n, b in zip(self._bool_out_names, self._bout_buf[:]):
             y[n] = 1.0 if b else 0.0
         return y
+
+    def output_vector(self) -> np.ndarray:
+        """All outputs in ``output_vector_names`` order (the Real outputs of OUTPUT_NAMES, then
+        ``visible`` as 0.0 / 1.0), read into one array that is refreshed in place: the same
+        array object on every call (copy it to keep a value). The loops' fast path: no dict."""
+        del self._log[:]
+        status = self._raw_get_real(self._comp, self._out_vr, self._n_out, self._vec_ptr)
+        if status:
+            self._check(self._api["GetReal"], status)
+        status = self._raw_get_bool(self._comp, self._bout_vr, self._n_bout, self._bout_buf)
+        if status:
+            self._check(self._api["GetBoolean"], status)
+        v, n = self._vec, self._n_real
+        for i, b in enumerate(self._bout_buf):
+            v[n + i] = 1.0 if b else 0.0
+        return v
 
     def outputs_array(self) -> np.ndarray:
         """The Real outputs (OUTPUT_NAMES without ``visible``, same order) as a new array."""

@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from controller import make_controller
-from controller.types import Command, Measurement
+from controller.types import MEASUREMENT_LAYOUT, Command, Measurement
 from fmu_plant import FMUError, Plant, ensure_fmu, fmi_version_of
-from run_core.results import RunRecorder
+from run_core.results import STATE_COLUMNS, RunRecorder
 
 #: Attitude beyond which a run is declared diverged (rad): the backstepping needs |phi|, |theta| < pi/2.
 ATTITUDE_LIMIT_RAD = math.radians(60.0)
@@ -65,14 +65,24 @@ def steps_per_second(period_s: float) -> int:
     return max(1, int(round(1.0 / period_s)))
 
 
+#: The plant state the divergence rule checks, in MEASUREMENT_LAYOUT's order (its first 12).
+STATE_NAMES = MEASUREMENT_LAYOUT[:12]
+
+
 def divergence_reason(outputs: dict) -> str | None:
-    """Return why the plant state counts as diverged, or None when it is fine."""
-    for name in ("x", "y", "z", "vx", "vy", "vz", "phi", "theta", "psi", "p", "q", "r"):
-        if not math.isfinite(outputs[name]):
-            return f"non-finite state: {name}"
-    if abs(outputs["phi"]) > ATTITUDE_LIMIT_RAD or abs(outputs["theta"]) > ATTITUDE_LIMIT_RAD:
+    """Return why the plant state (outputs by name) counts as diverged, or None when it is fine."""
+    return packed_divergence_reason([outputs[n] for n in MEASUREMENT_LAYOUT])
+
+
+def packed_divergence_reason(z) -> str | None:
+    """``divergence_reason`` of a packed measurement z (15,) (controller.types.MEASUREMENT_LAYOUT)."""
+    if not math.isfinite(sum(z[:12])):              # one sum: finite iff every entry is (no overflow here)
+        for name, v in zip(STATE_NAMES, z):
+            if not math.isfinite(v):
+                return f"non-finite state: {name}"
+    if abs(z[6]) > ATTITUDE_LIMIT_RAD or abs(z[7]) > ATTITUDE_LIMIT_RAD:
         return "attitude beyond limits (|phi| or |theta| > 60 deg)"
-    if outputs["visible"] < 0.5:
+    if z[14] < 0.5:
         return "feature lost from view"
     return None
 
@@ -98,11 +108,17 @@ class PixelNoise:
             return meas
         return dataclasses.replace(meas, pixel=meas.pixel + self._rng.normal(0.0, self.sigma, 2))
 
+    def apply_packed(self, z: np.ndarray) -> None:
+        """``apply`` in place on a packed measurement z (15,): the same draws in the same order."""
+        if self.sigma != 0.0 and z[14] >= 0.5:
+            z[12:14] += self._rng.normal(0.0, self.sigma, 2)
+
 
 def command_problem(cmd: Command) -> str | None:
     """Return why a command must not be applied (non-finite values), or None."""
-    values = (cmd.u, *cmd.tau)
-    if not all(math.isfinite(v) for v in values):
+    tau = cmd.tau
+    if not (math.isfinite(cmd.u) and math.isfinite(tau[0]) and math.isfinite(tau[1])
+            and math.isfinite(tau[2])):
         return "controller produced a non-finite command"
     return None
 
@@ -143,20 +159,27 @@ def run_direct(scenario, out_dir: str | Path, progress=None, *, fmu_path: str | 
     failure: BaseException | None = None
     try:
         with Plant(fmu, scenario.plant_params) as plant:
+            names = plant.output_vector_names
+            i_meas = np.array([names.index(n) for n in MEASUREMENT_LAYOUT])
+            i_state = np.array([names.index(n) for n in STATE_COLUMNS])
+            z, state = np.empty(len(i_meas)), np.empty(len(i_state))
             for k in range(n_steps + 1):
                 t = k * h
-                y = plant.outputs()
-                bad = divergence_reason(y)
+                y = plant.output_vector()
+                y.take(i_meas, out=z)
+                y.take(i_state, out=state)
+                bad = packed_divergence_reason(z)
                 cmd = applied = None
                 if bad is None:
-                    cmd = ctrl.step(t, noise.apply(measurement_from_outputs(y, t)))
+                    noise.apply_packed(z)
+                    cmd = ctrl.step_packed(t, z)
                     bad = command_problem(cmd)
                 if bad is None:
                     if not pending:
                         pending.extend([cmd] * delay_steps)
                     pending.append(cmd)
                     applied = pending.popleft()
-                err = rec.record(t, y, applied, ctrl.trace() if cmd is not None else None)
+                err = rec.record_state(t, state, applied, ctrl.trace() if cmd is not None else None)
                 if progress is not None and k % every == 0:
                     progress(t, err)
                 if bad:

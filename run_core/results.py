@@ -1,9 +1,14 @@
-"""Run results: streamed ``trajectory.csv``, ``summary.json`` and the paper's figures.
+"""Run results: ``trajectory.npy`` streamed in blocks, ``trajectory.csv``, ``summary.json``, figures.
 
 The recorder is transport-agnostic: the direct loop and the MAVLink plant node both feed it
-one row per control period. The CSV is line-buffered: every row reaches the OS as one whole
-line when it is recorded, so a killed process loses no recorded row (and leaves no half line);
-``finish`` always writes the summary.
+one row per control period. Rows go into a block of ``BLOCK_ROWS`` rows in memory (no
+formatting on the loop); each full block is appended to ``trajectory.npy`` (float64, the
+``COLUMNS`` order) and the file's header is rewritten to count it, so the file is a valid
+``.npy`` after every block: a killed process loses at most the rows of the block being filled
+(``BLOCK_ROWS`` = 256 rows = 0.512 s of a 2 ms run, 52 KB) and never leaves a half row.
+``finish`` appends the last partial block, always writes the summary, then exports
+``trajectory.csv`` from the binary file (the same rows, ``%r`` = shortest exact decimal,
+bit-for-bit round trip). ``read_trajectory`` reads either file.
 
 Memory is bounded whatever the run's length: the summary's figures are kept as streaming values
 (last row, time to 1 px, height error), and the rows the figures are drawn from sit in a
@@ -32,13 +37,65 @@ INPUT_COLUMNS = ("u", "tau_x", "tau_y", "tau_z")
 #: Controller diagnostics (NaN when the controller side did not report them).
 DIAG_COLUMNS = ("theta_hat_norm", "e_norm", "e1_u", "e1_v")
 COLUMNS = ("t",) + STATE_COLUMNS + INPUT_COLUMNS + ("image_error_px",) + DIAG_COLUMNS
+_I_IMG_U, _I_IMG_V, _I_VISIBLE, _I_Z = (COLUMNS.index(c) for c in ("img_u", "img_v", "visible", "z"))
 
 
 #: Rows held for the figures (6.5 MB); longer runs are decimated by 2 each time it fills up.
 PLOT_ROWS = 1 << 15
 
-#: One CSV row: %r of a float is its shortest exact decimal form (round-trips bit for bit).
-_ROW_FORMAT = ",".join(["%r"] * len(COLUMNS)) + "\n"
+#: Rows of one block of trajectory.npy (module docstring: what a hard crash can lose).
+BLOCK_ROWS = 256
+
+#: Bytes of the .npy header (format 1.0, padded): fixed, so it can be rewritten in place.
+_NPY_HEADER_BYTES = 128
+
+
+class TrajectoryFile:
+    """``trajectory.npy`` (rows of ``ncols`` float64) appended one block at a time; the header
+    is rewritten after each block so the file on disk is always a valid .npy of the rows so far."""
+
+    def __init__(self, path: Path, ncols: int):
+        self.path, self.ncols, self.rows = Path(path), ncols, 0
+        self._f = open(self.path, "wb")
+        self._header()
+
+    def _header(self) -> None:
+        self._f.seek(0)
+        np.lib.format.write_array_header_1_0(
+            self._f, {"descr": "<f8", "fortran_order": False, "shape": (self.rows, self.ncols)})
+        if self._f.tell() != _NPY_HEADER_BYTES:          # cannot happen below 1e80 rows
+            raise RuntimeError(f"npy header of {self._f.tell()} bytes")
+
+    def append(self, block: np.ndarray) -> None:
+        """Append rows (n, ncols), then count them in the header (both reach the OS at once)."""
+        self._f.seek(0, os.SEEK_END)
+        self._f.write(np.ascontiguousarray(block, dtype="<f8").tobytes())
+        self.rows += len(block)
+        self._header()
+        self._f.flush()
+
+    def close(self) -> None:
+        """Flush to disk and close (idempotent)."""
+        if not self._f.closed:
+            self._f.flush()
+            os.fsync(self._f.fileno())
+            self._f.close()
+
+
+def export_csv(npy_path: str | Path, csv_path: str | Path, columns=COLUMNS) -> int:
+    """Write the rows of a trajectory.npy as trajectory.csv (header line + one line per row).
+
+    Returns the number of rows. The values are written as ``%r`` (shortest exact decimal).
+    """
+    data = np.load(npy_path, mmap_mode="r")
+    fmt = ",".join(["%r"] * len(columns)) + "\n"
+    with open(csv_path, "w", encoding="ascii", newline="\n") as f:
+        f.write(",".join(columns) + "\n")
+        for i in range(0, len(data), 4096):
+            f.write("".join([fmt % tuple(r) for r in data[i:i + 4096].tolist()]))
+        f.flush()
+        os.fsync(f.fileno())
+    return len(data)
 
 
 def convergence_verdict(first_max_px: float, last_max_px: float, diverged: bool) -> str:
@@ -75,12 +132,12 @@ class RunRecorder:
     Parameters
     ----------
     out_dir : path
-        Created if missing. Receives ``trajectory.csv`` now and ``summary.json`` and PNGs at
-        :meth:`finish`.
+        Created if missing. Receives ``trajectory.npy`` while the run goes, ``trajectory.csv``
+        at :meth:`close`, and ``summary.json`` and PNGs at :meth:`finish`.
     targets : Targets
         What the run is scored against.
     trajectory : bool
-        False: no trajectory.csv (e.g. for campaigns); the summary and figures are the same.
+        False: no trajectory files (e.g. for campaigns); the summary and figures are the same.
     plot_rows : int
         Rows held for the figures (module docstring).
     """
@@ -90,72 +147,88 @@ class RunRecorder:
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.targets = targets
-        self._csv = None
-        if trajectory:
-            self._csv = open(self.out_dir / "trajectory.csv", "w", encoding="ascii", newline="\n",
-                             buffering=1)
-            self._csv.write(",".join(COLUMNS) + "\n")
+        self._yd = (float(targets.y_d[0]), float(targets.y_d[1]))
+        self._file = TrajectoryFile(self.out_dir / "trajectory.npy", len(COLUMNS)) if trajectory else None
+        self._block = np.empty((BLOCK_ROWS, len(COLUMNS)))
+        self._in_block = 0                  # rows of _block in use
         self._plot = np.empty((max(2, plot_rows), len(COLUMNS)))   # rows for the figures
-        self._held = 0                      # rows of _plot in use
-        self._stride = 1                    # row k is held when k % stride == 0
+        self._held = 0                      # rows of _plot in use: those with k % stride == 0
+        self._stride = 1
         self._count = 0                     # rows recorded
         self._first_t: float | None = None
-        self._last: tuple[float, ...] | None = None
+        self._last: np.ndarray | None = None     # the last row (a view into the block until it is flushed)
         self._last_above_1px: float | None = None
         self._first_after_above: float | None = None   # t of the first row after the last >= 1 px
         self._max_dz = 0.0
 
     def record(self, t: float, outputs: dict, command: Command | None, diag: dict | tuple | None) -> float:
-        """Append one row; returns the image error |y - y_d| in px (NaN if not visible)."""
-        visible = outputs["visible"] > 0.5
-        err = (math.hypot(outputs["img_u"] - self.targets.y_d[0], outputs["img_v"] - self.targets.y_d[1])
-               if visible else math.nan)
+        """Append one row from the plant outputs by name; returns the image error |y - y_d| in px
+        (NaN if not visible)."""
+        return self.record_state(t, [outputs[c] for c in STATE_COLUMNS], command, diag)
+
+    def record_state(self, t: float, state, command: Command | None, diag: dict | tuple | None) -> float:
+        """``record`` with the plant outputs as a sequence in STATE_COLUMNS order (16,)."""
+        row = self._block[self._in_block]
+        row[0] = t
+        row[1:17] = state
         if command is None:
-            inputs = (math.nan,) * 4
+            row[17:21] = math.nan
         else:
-            inputs = (command.u, command.tau[0], command.tau[1], command.tau[2])
-        row = ((float(t),) + tuple([float(outputs[c]) for c in STATE_COLUMNS])
-               + tuple([float(v) for v in inputs]) + (err,) + tuple(map(float, diag_row(diag))))
-        if self._csv is not None:
-            self._csv.write(_ROW_FORMAT % row)
-        self._hold(row)
+            row[17] = command.u
+            row[18:21] = command.tau
+        row[22:26] = diag_row(diag)
+        err = (math.hypot(row[_I_IMG_U] - self._yd[0], row[_I_IMG_V] - self._yd[1])
+               if row[_I_VISIBLE] > 0.5 else math.nan)
+        row[21] = err
+        dz = abs(row[_I_Z] - self.targets.z_bar)
+        self._in_block += 1
+        self._count += 1
+        self._last = row
+        if self._in_block == BLOCK_ROWS:
+            self._flush_block()
+        if self._first_t is None:
+            self._first_t = float(t)
         if not err < 1.0:          # NaN (not visible) counts as not converged
             self._last_above_1px = t
             self._first_after_above = None
         elif self._first_after_above is None:
-            self._first_after_above = row[0]
-        self._max_dz = max(self._max_dz, abs(outputs["z"] - self.targets.z_bar))
+            self._first_after_above = float(t)
+        if dz > self._max_dz:
+            self._max_dz = float(dz)
         return err
 
-    def _hold(self, row: tuple[float, ...]) -> None:
-        k, self._count = self._count, self._count + 1
-        if self._first_t is None:
-            self._first_t = row[0]
-        self._last = row
-        if k % self._stride:
-            return
-        if self._held == len(self._plot):   # full: keep every other row, hold half as often
-            half = self._plot[::2].copy()
+    def _flush_block(self) -> None:
+        """Hand the filled rows of the block to the file and to the figures' rows."""
+        rows = self._block[:self._in_block]
+        if self._file is not None:
+            self._file.append(rows)
+        k = np.arange(self._count - self._in_block, self._count)   # the rows' indices
+        while True:
+            sel = rows[k % self._stride == 0]
+            if self._held + len(sel) <= len(self._plot):
+                break
+            half = self._plot[:self._held:2].copy()     # full: keep every other row, hold half as often
             self._plot[:len(half)] = half
             self._held, self._stride = len(half), 2 * self._stride
-            if k % self._stride:
-                return
-        self._plot[self._held] = row
-        self._held += 1
+        self._plot[self._held:self._held + len(sel)] = sel
+        self._held += len(sel)
+        self._last = rows[-1].copy()        # the block is about to be reused
+        self._in_block = 0
 
     def plot_rows(self) -> np.ndarray:
         """The rows the figures are drawn from (every row up to ``plot_rows``; always the last)."""
+        if self._in_block:
+            self._flush_block()
         rows = self._plot[:self._held]
         if self._count and (self._count - 1) % self._stride:
             rows = np.vstack([rows, np.asarray(self._last, dtype=float)])
         return rows
 
     def close(self) -> None:
-        """Flush and close the CSV (idempotent)."""
-        if self._csv is not None and not self._csv.closed:
-            self._csv.flush()
-            os.fsync(self._csv.fileno())
-            self._csv.close()
+        """Append the last rows and close trajectory.npy (idempotent)."""
+        self.plot_rows()                # flushes the partial block
+        if self._file is not None:
+            self._file.close()
 
     def summary(self, diverged: bool, reason: str, extra: dict | None = None) -> dict:
         """The run's figures of merit (see README, summary.json)."""
@@ -163,7 +236,7 @@ class RunRecorder:
             base = {"final_image_error_px": None, "time_to_1px_s": None, "max_abs_height_error_m": None,
                     "final_yaw_rad": None, "final_position_ned_m": None, "sim_time_s": 0.0, "steps": 0}
         else:
-            last = self._last
+            last = tuple(float(v) for v in self._last)
             col = {c: i for i, c in enumerate(COLUMNS)}
             final_err = last[col["image_error_px"]]
             ttp = None
@@ -183,22 +256,33 @@ class RunRecorder:
         return base
 
     def finish(self, diverged: bool, reason: str, extra: dict | None = None, plots: bool = True) -> dict:
-        """Close the CSV, write ``summary.json`` (and the figures); return the summary."""
+        """Close trajectory.npy, write ``summary.json``, export trajectory.csv (written aside and
+        renamed, so an interrupted export leaves no partial file), draw the figures; return the
+        summary."""
         self.close()
         summary = self.summary(diverged, reason, extra)
         write_json(self.out_dir / "summary.json", summary)
+        if self._file is not None:
+            part = self.out_dir / "trajectory.csv.part"
+            export_csv(self._file.path, part)
+            os.replace(part, self.out_dir / "trajectory.csv")
         if plots and self._count:
             write_figures(self.plot_rows(), COLUMNS, self.targets, self.out_dir)
         return summary
 
 
 def read_trajectory(path: str | Path) -> dict[str, np.ndarray]:
-    """Read a ``trajectory.csv`` written by :class:`RunRecorder`: column name -> float array.
+    """Read a trajectory written by :class:`RunRecorder`: column name -> float array.
 
-    Rows of the wrong width (a final line cut by a crash) are skipped; a file with only the
-    header gives arrays of length 0.
+    ``path`` is trajectory.npy (read directly; after a hard crash: the complete blocks) or
+    trajectory.csv (rows of the wrong width, a final line cut by a crash, are skipped; a file
+    with only the header gives arrays of length 0).
     """
-    lines = Path(path).read_text(encoding="ascii").splitlines()
+    path = Path(path)
+    if path.suffix == ".npy":
+        a = np.load(path)
+        return {c: a[:, i].copy() for i, c in enumerate(COLUMNS)}
+    lines = path.read_text(encoding="ascii").splitlines()
     header = tuple(lines[0].split(",")) if lines else COLUMNS
     rows = [ln.split(",") for ln in lines[1:]]
     a = np.array([r for r in rows if len(r) == len(header)], dtype=float).reshape(-1, len(header))

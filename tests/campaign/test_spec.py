@@ -193,7 +193,7 @@ def test_simulate_runs_the_given_fmu_without_figures(tmp_path):
     scenario = load_scenario("paper", duration_s=0.1)
     s = _simulate(scenario, tmp_path / "lean", "direct", str(fmu))
     assert s["steps"] == 50 and (tmp_path / "lean" / "summary.json").exists()
-    assert not (tmp_path / "lean" / "trajectory.csv").exists() and not list((tmp_path / "lean").glob("*.png"))
+    assert not list((tmp_path / "lean").glob("trajectory.*")) and not list((tmp_path / "lean").glob("*.png"))
     _simulate(scenario, tmp_path / "kept", "direct", str(fmu), keep=True)
     assert (tmp_path / "kept" / "trajectory.csv").exists()
     with pytest.raises(Exception):

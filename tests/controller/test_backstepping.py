@@ -22,7 +22,7 @@ import pytest
 from controller import ControllerConfig, EstimatorOptions, make_controller
 from controller import camera_model as cm
 from controller import scenario_camera as sc
-from controller.backstepping import Chain, R_to_euler, euler_to_R, rate_law
+from controller.backstepping import NO_REF, R_to_euler, chain, euler_to_R, rate_law
 from controller.config import VehicleModel
 from controller.types import Measurement
 
@@ -53,8 +53,8 @@ def rk4(s, tau, ddu, h):
 
 def errors(s, tg, ref=None):
     R = s[6:15].reshape(3, 3)
-    ch = Chain(s[:3], s[3:6], R, s[15:18], R_to_euler(R), s[18], s[19], VEH.m, VEH.g,
-               tg.z_bar, tg.psi_bar, ref)
+    ch = chain(s[:3], s[3:6], R, s[15:18], np.array(R_to_euler(R)), s[18], s[19], VEH.m, VEH.g,
+               tg.z_bar, tg.psi_bar, NO_REF if ref is None else np.array(ref))
     return np.concatenate([[ch.d1], ch.d2, ch.d3, ch.d4, [ch.e3, ch.e4]]), ch
 
 
@@ -150,8 +150,10 @@ def test_rate_law_zeroes_delta4():
         R = euler_to_R(*(rng.normal(size=3) * 0.2))
         xi = np.array([10.0, -50.0, -54.0]) + rng.normal(size=3)
         v, w = rng.normal(size=3) * 0.4, rng.normal(size=3) * 0.2
-        ch = Chain(xi, v, R, w, R_to_euler(R), 44.0, 0.5, VEH.m, VEH.g, tg.z_bar, tg.psi_bar)
+        ch = chain(xi, v, R, w, np.array(R_to_euler(R)), 44.0, 0.5, VEH.m, VEH.g, tg.z_bar,
+                   tg.psi_bar, NO_REF)
         wd, dud = rate_law(ch, (0.0, 0.0, 0.0), 0.0)
-        ch2 = Chain(xi, v, R, wd, R_to_euler(R), 44.0, dud, VEH.m, VEH.g, tg.z_bar, tg.psi_bar)
+        ch2 = chain(xi, v, R, np.array(wd), np.array(R_to_euler(R)), 44.0, dud, VEH.m, VEH.g,
+                    tg.z_bar, tg.psi_bar, NO_REF)
         assert np.allclose(ch2.d4, 0.0, atol=1e-9)
         assert abs(ch2.psidot + ch2.e3) < 1e-12

@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[2]
@@ -49,9 +50,12 @@ def _alive(pid: int) -> bool:
 
 
 def _rows(path: Path) -> int:
+    """Rows so far of a .npy (a run's trajectory.npy is valid after every block) or a CSV."""
     try:
+        if path.suffix == ".npy":
+            return len(np.load(path, mmap_mode="r"))
         return len(path.read_text().splitlines()) - 1
-    except OSError:
+    except (OSError, ValueError, EOFError):           # not there yet / header not yet written
         return 0
 
 
@@ -91,7 +95,7 @@ def _summary(out: Path) -> dict:
 def test_run_stops_cleanly(tmp_path, transport, sig, code):
     out = tmp_path / "run"
     rc, err, kids = interrupt(["run", "--transport", transport, "--duration", "30", "--out", str(out), "-q"], sig,
-                              lambda: _rows(out / "trajectory.csv") > 200)
+                              lambda: _rows(out / "trajectory.npy") > 200)
     assert rc == code, err
     assert err.strip().endswith("interrupted" if sig == signal.SIGINT else "terminated (SIGTERM)")
     s = _summary(out)
@@ -103,7 +107,7 @@ def test_run_stops_cleanly(tmp_path, transport, sig, code):
 def test_bridge_waiting_for_its_controller_stops_cleanly(tmp_path):
     out = tmp_path / "bridge"
     rc, err, _ = interrupt(["bridge", "--connect", "udpin:127.0.0.1:0", "--out", str(out)], signal.SIGTERM,
-                           lambda: (out / "trajectory.csv").exists())
+                           lambda: (out / "trajectory.npy").exists())
     assert rc == 143, err
     assert _summary(out)["reason"] == "interrupted"
 
@@ -111,7 +115,7 @@ def test_bridge_waiting_for_its_controller_stops_cleanly(tmp_path):
 def test_hil_writes_its_report_when_interrupted(tmp_path):
     out = tmp_path / "hil"
     rc, err, kids = interrupt(["hil", "hil", "--out", str(out), "-q"], signal.SIGINT,
-                              lambda: _rows(out / "trajectory.csv") > 300)
+                              lambda: _rows(out / "trajectory.npy") > 300)
     assert rc == 130, err
     assert kids
     report = json.loads((out / "hil_report.json").read_text())

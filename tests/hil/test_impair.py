@@ -287,7 +287,7 @@ def test_hil_refuses_a_link_that_cannot_carry_the_rates(tmp_path):
     sc = load_scenario("hil")
     with pytest.raises(config.HilError, match=r"refusing to start.*do not fit.*57600 baud"):
         rehearsal.run_hil(sc, tmp_path, config.HilConfig(link="serial", baud=57600))
-    assert not (tmp_path / "trajectory.csv").exists()
+    assert not list(tmp_path.glob("trajectory.*"))
 
 
 def test_cli_help_budget_and_errors(capsys):

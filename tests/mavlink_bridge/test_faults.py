@@ -93,8 +93,8 @@ def test_plant_killed_makes_the_controller_exit_nonzero(tmp_path):
                             env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     try:
         deadline = time.monotonic() + 60
-        csv = tmp_path / "trajectory.csv"
-        while time.monotonic() < deadline and (not csv.exists() or csv.stat().st_size < 100_000):
+        npy = tmp_path / "trajectory.npy"                # ~500 rows (whole blocks) written
+        while time.monotonic() < deadline and (not npy.exists() or npy.stat().st_size < 100_000):
             time.sleep(0.1)
         os.killpg(plant.pid, signal.SIGKILL)
         plant.wait()
@@ -105,7 +105,8 @@ def test_plant_killed_makes_the_controller_exit_nonzero(tmp_path):
                 os.killpg(p.pid, signal.SIGKILL)
     assert ctrl.returncode == 3
     assert b"plant went silent" in err and b"vehicle 1/1" in err
-    assert len(csv_rows(csv)) > 100                       # every complete row parses
+    rows = np.load(npy)                                   # SIGKILL: the complete blocks, exact
+    assert len(rows) >= 256 and rows.shape[1] == len(COLUMNS) and np.isfinite(rows[:, 0]).all()
     msgs = dialect.read_tlog(tmp_path / "link.tlog")
     assert len(msgs) > 300 and "BAD_DATA" not in {m.get_type() for m in msgs}
 

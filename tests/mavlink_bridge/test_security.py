@@ -445,9 +445,9 @@ def test_a_run_that_ends_inside_its_failsafe_is_diverged_and_exits_1(tmp_path):
                              f"udpout:127.0.0.1:{port}", "--factory", HOVER], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
-        csv, deadline = tmp_path / "trajectory.csv", time.monotonic() + 60
-        while time.monotonic() < deadline and (not csv.exists() or csv.stat().st_size < 600 * 300):
-            time.sleep(0.02)                             # ~600 rows: t ~ 1.2 s
+        npy, deadline = tmp_path / "trajectory.npy", time.monotonic() + 60
+        while time.monotonic() < deadline and (not npy.exists() or npy.stat().st_size < 600 * 22 * 8):
+            time.sleep(0.02)                             # ~600 rows (whole blocks): t ~ 1.2 s
         os.killpg(ctrl.pid, signal.SIGKILL)
         out, _ = plant.communicate(timeout=60)
     finally:

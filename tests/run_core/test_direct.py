@@ -50,7 +50,7 @@ def test_pixel_noise_is_seeded_and_changes_only_the_measurement(tmp_path):
 
 def test_no_trajectory_no_plots_still_writes_the_summary(tmp_path):
     s = run_direct(load_scenario("paper", duration_s=0.1), tmp_path, plots=False, trajectory=False)
-    assert not (tmp_path / "trajectory.csv").exists() and not list(tmp_path.glob("*.png"))
+    assert not list(tmp_path.glob("trajectory.*")) and not list(tmp_path.glob("*.png"))
     assert json.loads((tmp_path / "summary.json").read_text())["steps"] == s["steps"] == 50
 
 

@@ -2,14 +2,19 @@
 import csv
 import json
 import math
+import signal
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from controller.types import Command
-from run_core.results import COLUMNS, RunRecorder, Targets
+from run_core.results import BLOCK_ROWS, COLUMNS, RunRecorder, Targets, read_trajectory
 from run_core.scenario import ScenarioError, build_scenario, load_scenario
 
+REPO = Path(__file__).resolve().parents[2]
 TARGETS = Targets(z_bar=-55.0, psi_bar=0.0, y_d=(382.0, 280.0))
 
 
@@ -50,16 +55,41 @@ def test_invisible_feature_counts_as_not_converged(tmp_path):
     assert s["final_image_error_px"] is None and s["time_to_1px_s"] is None and s["diverged"]
 
 
-def test_csv_rows_survive_without_finish_and_round_trip_exactly(tmp_path):
+def test_csv_round_trips_exactly_and_equals_the_binary_trajectory(tmp_path):
     rec = RunRecorder(tmp_path, TARGETS)
     vals = [0.1 + 1e-17 * k for k in range(3)]
     for t, e in enumerate(vals):
         rec.record(t * 0.002, outputs(e), CMD, {"theta_hat_norm": 1.0 / 3.0, "e_norm": 0.0, "e1": (1.0, 2.0)})
-    rec.close()     # e.g. the process is about to die: no summary, rows must be on disk
+    rec.finish(False, "completed", plots=False)
     rows = list(csv.DictReader(open(tmp_path / "trajectory.csv")))
     assert len(rows) == 3 and tuple(rows[0]) == COLUMNS
     assert float(rows[2]["img_u"]) == 382.0 + vals[2]
     assert float(rows[0]["theta_hat_norm"]) == 1.0 / 3.0
+    a, b = read_trajectory(tmp_path / "trajectory.npy"), read_trajectory(tmp_path / "trajectory.csv")
+    assert all(np.array_equal(a[c], b[c], equal_nan=True) for c in COLUMNS)
+    assert not (tmp_path / "trajectory.csv.part").exists()
+
+
+def test_a_killed_process_loses_at_most_the_block_being_filled(tmp_path):
+    """SIGKILL after 600 rows: trajectory.npy is a valid .npy of the 2 complete blocks, exact."""
+    code = f"""
+import os, signal
+import numpy as np
+from controller.types import Command
+from run_core.results import RunRecorder, Targets
+rec = RunRecorder({str(tmp_path)!r}, Targets())
+o = {{c: 0.0 for c in ("x", "y", "vx", "vy", "vz", "phi", "theta", "psi", "p", "q", "r", "depth",
+                      "img_u", "img_v")}}
+for k in range(600):
+    rec.record(k * 0.002, {{**o, "z": -55.0 + k / 3.0, "visible": 1.0}},
+               Command(u=44.0, tau=np.zeros(3), rates_sp=np.zeros(3)), None)
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+    p = subprocess.run([sys.executable, "-c", code], cwd=REPO)
+    assert p.returncode == -signal.SIGKILL
+    a = np.load(tmp_path / "trajectory.npy")
+    assert a.shape == (2 * BLOCK_ROWS, len(COLUMNS)) and 600 - len(a) < BLOCK_ROWS
+    assert np.array_equal(a[:, COLUMNS.index("z")], -55.0 + np.arange(len(a)) / 3.0)
 
 
 def test_paper_scenario_loads_with_the_paper_values():
