@@ -131,6 +131,15 @@ class RobustOptions:
     bias_gate_px : px, both act only while the virtual image error is below this (the final
         approach, where the vehicle is nearly at rest and level): the transient neither winds the
         integral up nor moves the tilt reference.
+    learn_jacobian : learn the image loop's 2x2 Jacobian B (virtual pixel rate per yaw-frame
+        horizontal velocity, px/m) on line by recursive least squares from the measured velocity
+        and the virtual pixel, starting from theta-hat's A_t / cz_hat, and servo with it:
+        r = -k B^-1 e (controller/robust.py, learn_jacobian).  The loop gain then tends to k
+        whatever the camera error, along the directions the vehicle moved.
+    jacobian_window_s : s, window of one RLS sample (dy over the window vs int v dt).
+    jacobian_forget_s : s, time constant of the RLS forgetting (lambda = exp(-window / forget)).
+    jacobian_p0 : 1/m^2, initial RLS covariance (times I): how far the first samples move B.
+    jacobian_min_move_m : m, a window is used only if the vehicle moved at least this far.
     """
 
     k_img: float = 0.15
@@ -141,6 +150,11 @@ class RobustOptions:
     image_integral_s: float = 0.0
     derotate_track_s: float = 0.0
     bias_gate_px: float = 5.0
+    learn_jacobian: bool = True
+    jacobian_window_s: float = 0.1
+    jacobian_forget_s: float = 10.0
+    jacobian_p0: float = 50.0
+    jacobian_min_move_m: float = 0.02
 
 
 @dataclass

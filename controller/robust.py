@@ -60,8 +60,19 @@ from .paper import (N_OUT, O_TAU_X, O_TAU_Y, O_TAU_Z, O_U, O_WD_P, O_WD_Q, O_WD_
 # image error (px) and whether it may integrate, the last measured tilt and the reference tilt
 # the de-rotation is relative to (rad; NaN when it does not track).
 R_IE_U, R_IE_V, R_E_U, R_E_V, R_E_INTEGRATES, R_TILT_PHI, R_TILT_THETA, R_REF_PHI, R_REF_THETA = range(9)
+# ... and the learned image Jacobian (learn_jacobian): the RLS parameters [B | C] (2x4 row-major:
+# B px/m per yaw-frame displacement, C px/rad per roll/pitch change; B[0, 0] NaN = not yet
+# initialised from theta-hat), their covariance P (4x4), the current window (elapsed s, y_v at
+# its start px, the integral of the yaw-frame velocity m, roll/pitch at its start rad) and the
+# number of updates.
+R_J = 9                       # rs[R_J:R_J + 8] = [B | C]
+R_P = R_J + 8                 # rs[R_P:R_P + 16] = P
+R_W_T, R_W_Y0, R_W_Y1, R_W_PHI0, R_W_PHI1, R_W_TILT0, R_W_TILT1, R_N_UPDATES = range(R_P + 16, R_P + 24)
+R_B00, R_B01, R_B10, R_B11 = R_J, R_J + 1, R_J + 4, R_J + 5
+N_RS = R_N_UPDATES + 1
 # Its parameters, ``RobustController._rprm`` (RobustOptions; TRACKS = derotate and track_s > 0).
-Q_K_IMG, Q_V_MAX, Q_FILTER_W, Q_DEROTATE, Q_TI, Q_TRACK_S, Q_GATE, Q_TRACKS = range(8)
+(Q_K_IMG, Q_V_MAX, Q_FILTER_W, Q_DEROTATE, Q_TI, Q_TRACK_S, Q_GATE, Q_TRACKS, Q_LEARN, Q_WINDOW,
+ Q_FORGET, Q_P0, Q_PHI_MIN) = range(13)
 # Its extra outputs: the virtual pixel y_v (px) and the velocity reference r (NED, m/s).
 O_YV_U, O_YV_V, O_R_N, O_R_E, O_R_D = range(N_OUT, N_OUT + 5)
 
@@ -107,9 +118,11 @@ def _inv3(M):
 
 
 @njit
-def reference(theta, R, xi, y, psi, yd0, yd1, rs, rprm):
+def reference(theta, R, xi, y, euler, yd0, yd1, rs, rprm):
     """Velocity reference r (3-tuple, NED, m/s) and the virtual pixel y_v (2-tuple, px) of the
-    module docstring; records the virtual image error in rs."""
+    module docstring; records the virtual image error in rs.  With learn_jacobian the error is
+    taken on y_v - C (tilt - tilt_ref), C the learned residual of the de-rotation (learn_jacobian)."""
+    psi = euler[2]
     N = theta[27:].reshape(3, 4)
     N3 = np.ascontiguousarray(N[:, :3])
     cp, sp = math.cos(psi), math.sin(psi)
@@ -133,10 +146,18 @@ def reference(theta, R, xi, y, psi, yd0, yd1, rs, rprm):
                + Rp[2, a] * theta[20 + 3 * a]
                - N[2, a] * (Rp[0, a] * xi[0] + Rp[1, a] * xi[1] + Rp[2, a] * xi[2]))
     e0, e1 = yv0 - yd0, yv1 - yd1
+    if rprm[Q_LEARN] != 0.0:                                      # what the de-rotation left of the tilt
+        tp, tt = (rs[R_REF_PHI], rs[R_REF_THETA]) if rprm[Q_TRACKS] != 0.0 else (0.0, 0.0)
+        e0 -= rs[R_J + 2] * (euler[0] - tp) + rs[R_J + 3] * (euler[1] - tt)
+        e1 -= rs[R_J + 6] * (euler[0] - tp) + rs[R_J + 7] * (euler[1] - tt)
     rs[R_E_U], rs[R_E_V] = e0, e1
     if rprm[Q_TI] > 0.0:                                          # PI image loop
         e0, e1 = e0 + rs[R_IE_U] / rprm[Q_TI], e1 + rs[R_IE_V] / rprm[Q_TI]
-    g = -rprm[Q_K_IMG] * cz / (a00 * a11 - a01 * a10)
+    if rprm[Q_LEARN] != 0.0:                                      # the learned Jacobian instead of A_t / cz
+        if math.isnan(rs[R_B00]):
+            rs[R_B00], rs[R_B01], rs[R_B10], rs[R_B11] = a00 / cz, a01 / cz, a10 / cz, a11 / cz
+        a00, a01, a10, a11, cz = rs[R_B00], rs[R_B01], rs[R_B10], rs[R_B11], 1.0
+    g = -rprm[Q_K_IMG] * cz / (a00 * a11 - a01 * a10)            # r = -k (A_t / cz)^-1 e
     r0, r1 = g * (a11 * e0 - a01 * e1), g * (-a10 * e0 + a00 * e1)
     spd = math.hypot(r0, r1)
     vmax = rprm[Q_V_MAX]
@@ -147,15 +168,63 @@ def reference(theta, R, xi, y, psi, yd0, yd1, rs, rprm):
 
 
 @njit
+def learn_jacobian(dt, yv, v, euler, lost, rs, rprm):
+    """Recursive least squares of the image loop's Jacobian B (y_v' = B v_yaw: the virtual level
+    camera's pixel rate per yaw-frame horizontal velocity) over windows of ``Q_WINDOW`` s:
+
+        dy_v = B phi + C dtilt,   phi = int v_yaw dt (m),  dtilt = change of (roll, pitch) (rad)
+
+    C takes up what the de-rotation with the *estimated* camera leaves of the tilt's pixel motion
+    (without it the tilt of every acceleration biases B: measured, 2x at +-50 %). Forgetting
+    factor exp(-window / forget_s); a window is used only when the vehicle moved (|phi| >=
+    Q_PHI_MIN m) and the feature stayed in view; an update that would flip the sign of det B or
+    make it ill-conditioned (|B|_F^2 > 100 |det B|) is refused."""
+    psi = euler[2]
+    cp, sp = math.cos(psi), math.sin(psi)
+    rs[R_W_PHI0] += dt * (cp * v[0] + sp * v[1])
+    rs[R_W_PHI1] += dt * (-sp * v[0] + cp * v[1])
+    rs[R_W_T] += dt
+    if lost or math.isnan(rs[R_W_Y0]):
+        rs[R_W_T] = rs[R_W_PHI0] = rs[R_W_PHI1] = 0.0
+        rs[R_W_Y0], rs[R_W_Y1] = (math.nan, math.nan) if lost else (yv[0], yv[1])
+        rs[R_W_TILT0], rs[R_W_TILT1] = euler[0], euler[1]
+        return
+    if rs[R_W_T] < rprm[Q_WINDOW] - 1e-9:
+        return
+    x = np.array([rs[R_W_PHI0], rs[R_W_PHI1], euler[0] - rs[R_W_TILT0], euler[1] - rs[R_W_TILT1]])
+    dy = np.array([yv[0] - rs[R_W_Y0], yv[1] - rs[R_W_Y1]])
+    rs[R_W_T] = rs[R_W_PHI0] = rs[R_W_PHI1] = 0.0
+    rs[R_W_Y0], rs[R_W_Y1], rs[R_W_TILT0], rs[R_W_TILT1] = yv[0], yv[1], euler[0], euler[1]
+    if math.hypot(x[0], x[1]) < rprm[Q_PHI_MIN]:
+        return
+    lam = math.exp(-rprm[Q_WINDOW] / rprm[Q_FORGET])
+    Th = rs[R_J:R_J + 8].reshape(2, 4)
+    P = rs[R_P:R_P + 16].reshape(4, 4)
+    Px = P @ x
+    K = Px / (lam + x @ Px)                                          # gain P x / (lam + x^T P x)
+    Th_new = Th + np.outer(dy - Th @ x, K)                           # innovation dy - [B | C] x
+    b00, b01, b10, b11 = Th_new[0, 0], Th_new[0, 1], Th_new[1, 0], Th_new[1, 1]
+    det_old, det_new = Th[0, 0] * Th[1, 1] - Th[0, 1] * Th[1, 0], b00 * b11 - b01 * b10
+    if det_new * det_old <= 0.0 or b00 * b00 + b01 * b01 + b10 * b10 + b11 * b11 > 100.0 * abs(det_new):
+        return
+    Th[:, :] = Th_new
+    P[:, :] = (P - np.outer(K, Px)) / lam
+    rs[R_N_UPDATES] += 1.0
+
+
+@njit
 def robust_step(t, z, st, prm, KK, I, Pinv, theta, rhs, Linv, H, Minv, G, W0, out, f, rs, rprm):
     """One control period of the robust variant (module docstring); the arguments are
     paper.paper_step's plus f (4, 3) the reference filter, rs and rprm (R_*, Q_*)."""
-    if not math.isnan(st[S_T_PREV]) and t - st[S_T_PREV] > 0.0:
-        integrate_reference(t - st[S_T_PREV], f, rs, rprm, st[S_LOST] != 0.0)
+    t_prev = st[S_T_PREV]
+    if not math.isnan(t_prev) and t - t_prev > 0.0:
+        integrate_reference(t - t_prev, f, rs, rprm, st[S_LOST] != 0.0)
     xi, v, euler, w, y, R = advance(t, z, st, prm, theta, rhs, Linv, H, Minv)
     if rprm[Q_TRACKS] != 0.0:
         rs[R_TILT_PHI], rs[R_TILT_THETA] = euler[0], euler[1]
-    r, yv = reference(theta, R, xi, y, euler[2], prm[P_YD_U], prm[P_YD_V], rs, rprm)
+    r, yv = reference(theta, R, xi, y, euler, prm[P_YD_U], prm[P_YD_V], rs, rprm)
+    if rprm[Q_LEARN] != 0.0 and not math.isnan(t_prev) and t > t_prev:
+        learn_jacobian(t - t_prev, yv, v, euler, st[S_LOST] != 0.0, rs, rprm)
     if st[S_LOST] != 0.0:                                         # hold: zero velocity reference
         r = (0.0, 0.0, 0.0)
         rs[R_E_INTEGRATES] = 0.0
@@ -196,14 +265,21 @@ class RobustController(PaperController):
             self._set_Linv(est.lambda_inverse(replace(cfg.estimator, lambda_mode="per_parameter"),
                                               self._theta0_39[self._free]))
         self._rprm = np.array([ro.k_img, ro.v_max, ro.filter_w, ro.derotate, ro.image_integral_s,
-                               ro.derotate_track_s, ro.bias_gate_px, cfg_tracks(cfg)], float)
+                               ro.derotate_track_s, ro.bias_gate_px, cfg_tracks(cfg),
+                               ro.learn_jacobian, ro.jacobian_window_s, ro.jacobian_forget_s,
+                               ro.jacobian_p0, ro.jacobian_min_move_m], float)
 
     def reset(self):
         super().reset()
         self._out = np.concatenate([self._out, np.full(5, math.nan)])
         self._f = np.zeros((4, 3))       # rows r_f, r_f', r_f'', r_f''' (NED)
         ref = 0.0 if cfg_tracks(self.cfg) else math.nan   # level until the final approach
-        self._rs = np.array([0.0, 0.0, math.inf, math.inf, 0.0, 0.0, 0.0, ref, ref])
+        self._rs = np.zeros(N_RS)
+        self._rs[[R_E_U, R_E_V, R_REF_PHI, R_REF_THETA, R_B00, R_W_Y0]] = (
+            math.inf, math.inf, ref, ref, math.nan, math.nan)
+        P = self._rs[R_P:R_P + 16].reshape(4, 4)
+        P[[0, 1], [0, 1]] = self.cfg.robust.jacobian_p0             # 1/m^2 on B
+        P[[2, 3], [2, 3]] = self.cfg.robust.jacobian_p0 * 1e4         # 1/rad^2 on C (prior C = 0)
 
     def _kernel_args(self):
         return super()._kernel_args() + (self._f, self._rs, self._rprm)
@@ -220,6 +296,16 @@ class RobustController(PaperController):
     f3 = property(lambda s: s._f[3].copy(), doc="r_f''' of the last step (3,), NED.")
     ie = property(lambda s: (s._rs[R_IE_U], s._rs[R_IE_V]),
                   doc="Integral of the virtual image error, px s (image_integral_s).")
+
+    @property
+    def learned_jacobian(self) -> np.ndarray | None:
+        """The image loop's Jacobian B (2, 2), px/m (learn_jacobian; None before the first step
+        or when off), and ``jacobian_updates``: how many RLS windows moved it."""
+        if not self.cfg.robust.learn_jacobian or math.isnan(self._rs[R_B00]):
+            return None
+        return self._rs[R_J:R_J + 8].reshape(2, 4)[:, :2].copy()
+
+    jacobian_updates = property(lambda s: int(s._rs[R_N_UPDATES]), doc="RLS windows used so far.")
 
     @property
     def tilt_ref(self):

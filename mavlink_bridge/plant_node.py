@@ -64,7 +64,7 @@ from mavlink_bridge import codec
 from mavlink_bridge.link import Link
 from mavlink_bridge.onboard import FailsafeConfig, FailsafeEpisode, InverseDynamics
 from mavlink_bridge.pacer import RealtimePacer
-from run_core.direct import divergence_reason, resolve_fmu, steps_per_second
+from run_core.direct import ViewWatch, divergence_reason, resolve_fmu, steps_per_second
 from run_core.results import RunRecorder
 from run_core.scenario import Scenario, ScenarioError
 from run_core.stats import BoundedLog, Samples
@@ -394,6 +394,7 @@ class PlantNode:
                                  f"(over MAVLink use `helivs hil --impair` for link delay)")
         cfg, h = self.cfg, scenario.period_s
         self.h = h
+        self.view = ViewWatch(scenario.max_out_of_view_s, h)
         self._decay = 0.5 ** (h / cfg.adaptive_half_life_s) if cfg.adaptive_half_life_s > 0 else 0.0
         self.pacer = RealtimePacer(h, cfg.speed, cfg.slip_after_s, self.service)
         vehicle = InverseDynamics.from_params({**PARAMETER_DEFAULTS, **scenario.plant_params},
@@ -441,7 +442,7 @@ class PlantNode:
         cfg, h = self.cfg, self.h
         lockstep = cfg.mode == "lockstep"
         y = self.y_now = plant.outputs()
-        bad = divergence_reason(y)
+        bad = divergence_reason(y) or self.view.update(0.0, y["visible"] > 0.5)
         if bad is None:
             self.handshake(y)
         self.pacer.begin()
@@ -479,7 +480,7 @@ class PlantNode:
             except FMUError as exc:
                 return True, f"plant rejected the step: {exc}"
             y = self.y_now = plant.outputs()
-            bad = divergence_reason(y)
+            bad = divergence_reason(y) or self.view.update(t + h, y["visible"] > 0.5)
             if lockstep and self.failsafe is None and bad is None:
                 self.publish(y, t + h, heartbeat=False)
         return False, "completed"
@@ -621,6 +622,7 @@ class PlantNode:
             "wall_time_s": time.perf_counter() - wall0, "scenario": scenario.name,
             "loop_wall_time_s": None if self.loop_start is None else time.perf_counter() - self.loop_start,
             "controller_variant": scenario.controller_cfg.variant, "fmi_version": self._fmi_version,
+            **self.view.summary(),
             "rejected_messages": self.link.rejected, "rejections": dict(self.link.rejections),
             "frames_sent": self.link.frames_sent, "frames_received": self.link.frames_received,
             "stale_setpoints": self.stale, "foreign_heartbeats": self.foreign_heartbeats,

@@ -70,7 +70,8 @@ STATE_NAMES = MEASUREMENT_LAYOUT[:12]
 
 
 def divergence_reason(outputs: dict) -> str | None:
-    """Return why the plant state (outputs by name) counts as diverged, or None when it is fine."""
+    """Return why the plant state (outputs by name) counts as diverged, or None when it is fine.
+    (The feature out of view is not a divergence by itself: see ViewWatch.)"""
     return packed_divergence_reason([outputs[n] for n in MEASUREMENT_LAYOUT])
 
 
@@ -82,9 +83,53 @@ def packed_divergence_reason(z) -> str | None:
                 return f"non-finite state: {name}"
     if abs(z[6]) > ATTITUDE_LIMIT_RAD or abs(z[7]) > ATTITUDE_LIMIT_RAD:
         return "attitude beyond limits (|phi| or |theta| > 60 deg)"
-    if z[14] < 0.5:
-        return "feature lost from view"
     return None
+
+
+class ViewWatch:
+    """Loss of view as a controlled event, not a verdict.
+
+    While the feature is out of view the controllers hold (controller/paper.py, robust.py: no
+    image term, zero horizontal velocity reference; height and yaw held) and the run goes on; it
+    is called lost only when one out-of-view episode lasts longer than ``max_s``. Every loop
+    (direct, plant node, SITL) feeds it each control period.
+
+    Parameters
+    ----------
+    max_s : float
+        Longest allowed episode, s (scenario ``[run] max_out_of_view_s``).
+    period_s : float
+        Control period, s: each out-of-view sample counts for one period.
+    """
+
+    def __init__(self, max_s: float, period_s: float):
+        self.max_s, self.h = float(max_s), float(period_s)
+        self.total_s = 0.0          # time out of view, s
+        self.longest_s = 0.0        # the longest episode so far, s
+        self.episodes = 0
+        self._since: float | None = None   # start of the current episode, s
+
+    def update(self, t: float, visible: bool) -> str | None:
+        """Account the sample at t; return the reason the run is lost, or None."""
+        if visible:
+            self._since = None
+            return None
+        if self._since is None:
+            self._since = t
+            self.episodes += 1
+        self.total_s += self.h
+        length = t - self._since + self.h
+        self.longest_s = max(self.longest_s, length)
+        if length > self.max_s + 1e-9:
+            return (f"feature out of view for longer than {self.max_s:g} s "
+                    f"(since t = {self._since:.3f} s)")
+        return None
+
+    def summary(self) -> dict:
+        """summary.json entries: time_out_of_view_s, longest_out_of_view_s, out_of_view_episodes,
+        max_out_of_view_s."""
+        return {"time_out_of_view_s": round(self.total_s, 9), "longest_out_of_view_s": round(self.longest_s, 9),
+                "out_of_view_episodes": self.episodes, "max_out_of_view_s": self.max_s}
 
 
 class PixelNoise:
@@ -156,6 +201,7 @@ def run_direct(scenario, out_dir: str | Path, progress=None, *, fmu_path: str | 
     every = steps_per_second(h)
     delay_steps = int(round(scenario.input_delay_s / h))
     pending: collections.deque = collections.deque()
+    view = ViewWatch(scenario.max_out_of_view_s, h)
     failure: BaseException | None = None
     try:
         with Plant(fmu, scenario.plant_params) as plant:
@@ -168,7 +214,7 @@ def run_direct(scenario, out_dir: str | Path, progress=None, *, fmu_path: str | 
                 y = plant.output_vector()
                 y.take(i_meas, out=z)
                 y.take(i_state, out=state)
-                bad = packed_divergence_reason(z)
+                bad = packed_divergence_reason(z) or view.update(t, z[14] >= 0.5)
                 cmd = applied = None
                 if bad is None:
                     noise.apply_packed(z)
@@ -202,7 +248,7 @@ def run_direct(scenario, out_dir: str | Path, progress=None, *, fmu_path: str | 
         rec.close()
     extra = {"transport": "direct", "input_delay_s": delay_steps * h, "pixel_noise_px": noise.sigma, "wall_time_s": time.perf_counter() - wall0,
              "scenario": scenario.name, "controller_variant": scenario.controller_cfg.variant,
-             "fmi_version": fmi_version}
+             "fmi_version": fmi_version, **view.summary()}
     summary = rec.finish(diverged, reason, extra, plots=plots)
     if failure is not None:
         raise failure

@@ -6,6 +6,16 @@ from pathlib import Path
 import numpy as np
 
 
+def out_of_view_spans(t: np.ndarray, visible: np.ndarray) -> list[tuple[float, float]]:
+    """[(t_start, t_end), ...] of the runs of samples with visible < 0.5 (t_end: the next sample)."""
+    lost = np.asarray(visible) < 0.5
+    if not lost.any():
+        return []
+    edges = np.flatnonzero(np.diff(np.r_[0, lost.astype(np.int8), 0]))
+    t_next = np.r_[t, t[-1] + (t[-1] - t[-2] if len(t) > 1 else 0.0)]
+    return [(float(t[a]), float(t_next[b])) for a, b in zip(edges[::2], edges[1::2])]
+
+
 def write_figures(rows: np.ndarray, columns: tuple[str, ...], targets, out_dir: Path) -> list[Path]:
     """Write fig2a_position.png, fig2b_euler.png, fig3a_image_error.png, fig3b_projection_error.png.
 
@@ -54,8 +64,12 @@ def write_figures(rows: np.ndarray, columns: tuple[str, ...], targets, out_dir: 
     save(fig, "fig2b_euler.png")
 
     fig, ax = plt.subplots(figsize=(7, 4))
-    ax.plot(t, c["img_u"] - targets.y_d[0], label="u - u_d")
-    ax.plot(t, c["img_v"] - targets.y_d[1], label="v - v_d")
+    vis = c["visible"] >= 0.5
+    ax.plot(t, np.where(vis, c["img_u"] - targets.y_d[0], np.nan), label="u - u_d")
+    ax.plot(t, np.where(vis, c["img_v"] - targets.y_d[1], np.nan), label="v - v_d")
+    spans = out_of_view_spans(t, c["visible"])
+    for i, (a, b) in enumerate(spans):
+        ax.axvspan(a, b, color="0.8", label=f"out of view ({sum(e - s for s, e in spans):.2f} s)" if i == 0 else None)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("image error [px]")
     ax.grid(True)

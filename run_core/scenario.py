@@ -12,6 +12,8 @@ is relative to the very camera the FMU renders.
 """
 from __future__ import annotations
 
+import dataclasses
+import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +28,7 @@ from controller import (
     Targets,
     VehicleModel,
 )
+from controller.backstepping import euler_to_R
 from controller.scenario_camera import Camera, initial_theta
 from fmu_plant import PARAMETER_DEFAULTS
 from run_core import results
@@ -36,6 +39,9 @@ from run_core.userfiles import read_user_file
 #: top-level ``scenarios/`` is a symbolic link to it), so they are found by name from a wheel too.
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 _MATRIX_GAINS = {"K1", "K2", "K5", "K1_rate", "K2_rate"}
+#: Default of ``[run] max_out_of_view_s``, s: longer than the 2.1 s the robust variant needs to
+#: bring the feature back from an image-edge start (docs/controller.md, "Loss of view").
+DEFAULT_MAX_OUT_OF_VIEW_S = 5.0
 
 
 class ScenarioError(ValueError):
@@ -51,7 +57,9 @@ class Scenario:
     period_s : control period, s; duration_s : simulated time, s; camera : the true camera;
     input_delay_s : pure delay added between controller and plant inputs, s (rounded to whole
     control periods; 0 = none), for delay-margin checks; pixel_noise_px, pixel_noise_seed :
-    Gaussian noise on the measured pixel (std, px; direct transport), 0 = none.
+    Gaussian noise on the measured pixel (std, px; direct transport), 0 = none;
+    max_out_of_view_s : how long the feature may stay out of view without a break before the
+    run is called lost, s (run_core.direct.ViewWatch).
     """
 
     name: str
@@ -65,6 +73,7 @@ class Scenario:
     input_delay_s: float = 0.0
     pixel_noise_px: float = 0.0
     pixel_noise_seed: int = 0
+    max_out_of_view_s: float = DEFAULT_MAX_OUT_OF_VIEW_S
 
 
 def scenario_names() -> list[str]:
@@ -91,6 +100,16 @@ def resolve_path(spec: str | Path) -> Path:
         raise ScenarioError(f"{spec}: not a regular file")
     raise ScenarioError(f"no scenario file {str(spec)!r}: give a path to a .toml file or the name of "
                         f"a shipped one: {', '.join(scenario_names())} (in {SCENARIO_DIR})")
+
+
+def estimate_camera(camera: Camera, est: dict) -> Camera:
+    """The camera the initial estimate is built on (``[estimate]`` mount_roll_deg, mount_pitch_deg,
+    mount_yaw_deg; default 0): the true mount is rotated by R = Rz(yaw) Ry(pitch) Rx(roll) (body
+    axes) from this one, Rc_true = R Rc_est, so Rc_est = R^T Rc_true (tc and the intrinsics as true)."""
+    angles = [math.radians(float(est.get(f"mount_{a}_deg", 0.0))) for a in ("roll", "pitch", "yaw")]
+    if not any(angles):
+        return camera
+    return dataclasses.replace(camera, Rc=euler_to_R(*angles).T @ camera.Rc)
 
 
 def camera_from_params(params: dict[str, float] | None = None) -> Camera:
@@ -140,8 +159,9 @@ def build_scenario(doc: dict, source: str = "") -> Scenario:
                            l1=plant["l1"], l2=plant["l2"], l3=plant["l3"], c1=plant["c1"], c2=plant["c2"])
     camera = camera_from_params(plant)
     est = doc.get("estimate", {})
-    theta0 = initial_theta(camera, kind=est.get("error", "true"), frac=float(est.get("magnitude", 0.3)),
-                           seed=est.get("seed"), n_params=estimator.n_params)
+    theta0 = initial_theta(estimate_camera(camera, est), kind=est.get("error", "true"),
+                           frac=float(est.get("magnitude", 0.3)), seed=est.get("seed"),
+                           n_params=estimator.n_params)
     cfg = ControllerConfig(variant=variant, mode=mode, theta0=theta0,
                            true_camera=camera if variant == "ibvs-calibrated" else None,
                            vehicle=vehicle, targets=targets, gains=_gains(ctl),
@@ -154,7 +174,8 @@ def build_scenario(doc: dict, source: str = "") -> Scenario:
                     targets=targets,
                     period_s=period, duration_s=duration, camera=camera, source=source,
                     input_delay_s=delay, pixel_noise_px=noise,
-                    pixel_noise_seed=int(run.get("pixel_noise_seed", 0)))
+                    pixel_noise_seed=int(run.get("pixel_noise_seed", 0)),
+                    max_out_of_view_s=float(run.get("max_out_of_view_s", DEFAULT_MAX_OUT_OF_VIEW_S)))
 
 
 def read_document(path: str | Path) -> dict:

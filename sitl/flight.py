@@ -19,7 +19,7 @@ from pymavlink.dialects.v20 import ardupilotmega as apm
 
 from controller.types import Command
 from mavlink_bridge.cosim import ControllerProcess
-from run_core.direct import divergence_reason
+from run_core.direct import ViewWatch, divergence_reason
 from run_core.results import RunRecorder
 from sitl.heli_servos import VehicleParams
 
@@ -232,6 +232,7 @@ class SitlRun:
         self.note("engaged: controller and camera started", "engaged")
         diverged, reason = False, "completed"
         errs = []
+        view = ViewWatch(self.scenario.max_out_of_view_s, self.camera_period)
         try:
             while True:
                 self.pump(0.002)
@@ -248,7 +249,7 @@ class SitlRun:
                 rates = np.array(sp[2]) if sp else np.full(3, np.nan)
                 err = rec.record(t - t_engage, y, Command(u, np.asarray(tau), rates), self.router.diag)
                 errs.append((t - t_engage, err))
-                bad = divergence_reason(y)
+                bad = divergence_reason(y) or view.update(t - t_engage, y["visible"] > 0.5)
                 if bad:
                     diverged, reason = True, bad
                     break
@@ -258,7 +259,7 @@ class SitlRun:
             self.router.end_controller()
             ctl = self.controller.stop(5.0) if self.controller else {}
         finite = [e for _t, e in errs if e == e]
-        extra = self._extra(ctl)
+        extra = {**self._extra(ctl), **view.summary()}
         extra.update(engaged_at_vehicle_time_s=t_engage,
                      image_error_initial_px=finite[0] if finite else None,
                      image_error_final_px=finite[-1] if finite else None,

@@ -22,7 +22,7 @@ BIAS_VEL_MPS = np.array([-0.015, 0.014, 0.0])
 
 
 def _fly(fmu: str, bias_rejection: bool, duration_s: float = 60.0) -> np.ndarray:
-    sc = load_scenario("robust")
+    sc = load_scenario("robust-autopilot")
     ro = sc.controller_cfg.robust
     if not bias_rejection:
         ro = dataclasses.replace(ro, image_integral_s=0.0, derotate_track_s=0.0)
@@ -44,7 +44,7 @@ def _fly(fmu: str, bias_rejection: bool, duration_s: float = 60.0) -> np.ndarray
 
 
 def test_robust_scenario_turns_bias_rejection_on():
-    ro = load_scenario("robust").controller_cfg.robust
+    ro = load_scenario("robust-autopilot").controller_cfg.robust
     assert ro.image_integral_s > 0 and ro.derotate_track_s > 0 and ro.bias_gate_px > 0
     assert load_scenario("paper").controller_cfg.robust.image_integral_s == 0.0   # default off
 
@@ -52,6 +52,6 @@ def test_robust_scenario_turns_bias_rejection_on():
 @pytest.mark.slow
 def test_a_biased_estimate_plateaus_without_and_converges_with_bias_rejection(fmu):
     plain, rejecting = _fly(fmu, False), _fly(fmu, True)
-    h = load_scenario("robust").period_s
+    h = load_scenario("robust-autopilot").period_s
     assert plain[-int(10 / h):].min() > 3.0                 # stuck several pixels off y_d
     assert rejecting[-int(10 / h):].max() < 1.0             # < 1 px over the last 10 s

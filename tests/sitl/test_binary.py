@@ -67,7 +67,7 @@ def _mean_pixel_converged_s(out: Path) -> float | None:
     t = tr["t"]
     n = max(1, int(round(1.0 / np.median(np.diff(t)))))
     k = np.ones(n) / n
-    yd = load_scenario("robust").targets.y_d
+    yd = load_scenario("robust-autopilot").targets.y_d
     e = np.hypot(np.convolve(tr["img_u"] - yd[0], k, "same"), np.convolve(tr["img_v"] - yd[1], k, "same"))
     ok = t <= t[-1] - 0.5                  # the mean is centred: the last half second is one-sided
     above = t[ok][~(e[ok] < 1.0)]
@@ -100,13 +100,13 @@ PX4 = _binary(runner.PX4_ENV)
 @pytest.mark.skipif(AP is None, reason=f"{runner.ARDUPILOT_ENV} names no binary")
 def test_robust_variant_through_ardupilot(tmp_path):
     out = tmp_path / "robust"
-    _check_robust_ardupilot(_fly("ardupilot", "robust", AP, out), out, ideal=False)
+    _check_robust_ardupilot(_fly("ardupilot", "robust-autopilot", AP, out), out, ideal=False)
 
 
 @pytest.mark.skipif(AP is None, reason=f"{runner.ARDUPILOT_ENV} names no binary")
 def test_robust_variant_through_ardupilot_ideal_ahrs_below_1px(tmp_path):
     out = tmp_path / "robust-ideal"
-    _check_robust_ardupilot(_fly("ardupilot", "robust", AP, out, "--ideal-ahrs"), out, ideal=True)
+    _check_robust_ardupilot(_fly("ardupilot", "robust-autopilot", AP, out, "--ideal-ahrs"), out, ideal=True)
 
 
 @pytest.mark.skipif(AP is None, reason=f"{runner.ARDUPILOT_ENV} names no binary")
@@ -116,7 +116,7 @@ def test_paper_variant_through_ardupilot(tmp_path):
 
 @pytest.mark.skipif(PX4 is None, reason=f"{runner.PX4_ENV} names no binary")
 def test_robust_variant_through_px4_below_1px(tmp_path):
-    _check_robust(_fly("px4", "robust", PX4, tmp_path / "robust"))
+    _check_robust(_fly("px4", "robust-autopilot", PX4, tmp_path / "robust"))
 
 
 @pytest.mark.skipif(PX4 is None, reason=f"{runner.PX4_ENV} names no binary")
