@@ -1,6 +1,7 @@
 """Wall time of one scenario (default: the 60 s paper run): lockstep over UDP with the controller
-in its own process vs. the direct transport, in the same invocation; median message round trip;
-and the difference between the two trajectories (the float32 quantisation of MAVLink fields).
+in its own process vs. the direct transport, in the same invocation; the message round trip
+against the floor of the machine; and the difference between the two trajectories (the float32
+quantisation of MAVLink fields).
 
     python benchmarks/bench_link.py [--duration 60] [--transports direct,udp] [--repeat 1] [--out DIR]
 
@@ -8,6 +9,15 @@ Prints one JSON object. ``ratio_<t>`` = wall(t) / wall(direct) of the loop (afte
 ``realtime_factor_<t>`` = simulated time / wall time; ``cpu_<t>_s`` = CPU time of this process
 and its children during the run (start-up and plots included): on a loaded machine the wall time
 of a lockstep run also holds the waits for a free CPU, the CPU time does not.
+
+The floor, measured first in the same invocation: ``pingpong_udp_us``, the round trip of a raw
+two-process UDP ping-pong in Python (a child process of this script echoing, for each datagram of
+the size of a lockstep state datagram, a reply of the size of the setpoint datagram, both packed
+and unpacked with ``struct``; median and p99 over ``--pingpong`` round trips).
+``controller_step_<t>_us``: the controller library's calls per step as the controller process
+measured them (summary.json ``controller_timing.step_us``); ``overhead_<t>_us`` = median round
+trip - that median: what the link costs per step; ``overhead_ratio_<t>`` = overhead / ping-pong
+median.
 """
 from __future__ import annotations
 
@@ -15,18 +25,79 @@ import argparse
 import json
 import os
 import resource
+import socket
+import struct
+import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from controller.types import Command  # noqa: E402
+from mavlink_bridge import codec  # noqa: E402
 from mavlink_bridge.cosim import run_cosim  # noqa: E402
 from run_core.scenario import load_scenario  # noqa: E402
 
 STATE = ("x", "y", "z", "vx", "vy", "vz", "phi", "theta", "psi", "p", "q", "r", "img_u", "img_v")
+
+
+def _datagram_sizes() -> tuple[int, int]:
+    """Bytes of one lockstep state datagram and of one setpoint + diagnostics datagram (unsigned)."""
+    m = codec.mav.MAVLink(None, 1, 1)
+    out = {n: 0.123 for n in STATE} | {"visible": 1.0}
+    state = sum(len(w.pack(m, v)) for w, v in codec.state_fields(out, 1.234))
+    cmd = Command(45.0, (0.1, -0.2, 0.03), (0.0, 0.0, 0.0))
+    reply = [codec.setpoint_fields(cmd, 1_234_000, "torque", codec.SetpointLimits(), (1, 1)),
+             codec.diagnostics_fields((1.0, 2.0, 3.0, 4.0), 1_234_000)]
+    return state, sum(len(w.pack(m, v)) for w, v in reply)
+
+
+def _floats(size: int) -> struct.Struct:
+    return struct.Struct(f"<{size // 4}f{size % 4}x")
+
+
+def _echo(port: int, size: int, reply_size: int) -> None:
+    """The ping-pong child: unpack each datagram, answer with a packed reply, until a 1-byte one."""
+    rx, tx = _floats(size), _floats(reply_size)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.connect(("127.0.0.1", port))
+    values = (0.5,) * (reply_size // 4)
+    sock.send(b"ready")
+    while len(data := sock.recv(2048)) > 1:
+        rx.unpack(data)
+        sock.send(tx.pack(*values))
+
+
+def pingpong(n: int) -> dict:
+    """Round trips of the raw two-process UDP ping-pong (module docstring), us."""
+    size, reply_size = _datagram_sizes()
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    child = subprocess.Popen([sys.executable, __file__, "--echo", "%d,%d,%d" % (sock.getsockname()[1], size,
+                                                                               reply_size)])
+    try:
+        sock.settimeout(30.0)
+        _, peer = sock.recvfrom(16)
+        sock.connect(peer)
+        tx, rx = _floats(size), _floats(reply_size)
+        values = (0.25,) * (size // 4)
+        rtt = []
+        for _ in range(n + n // 10):                 # the first tenth warms up and is dropped
+            t0 = time.perf_counter()
+            sock.send(tx.pack(*values))
+            rx.unpack(sock.recv(2048))
+            rtt.append((time.perf_counter() - t0) * 1e6)
+        sock.send(b"x")
+        rtt = np.sort(rtt[n // 10:])
+    finally:
+        child.wait(10)
+        sock.close()
+    return {"median": round(float(np.median(rtt)), 1), "p99": round(float(np.percentile(rtt, 99)), 1),
+            "n": n, "state_bytes": size, "reply_bytes": reply_size}
 
 
 def _loop_time(summary: dict) -> float:
@@ -45,11 +116,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--transports", default="direct,udp", help="comma list of direct, udp, serial, memory")
     p.add_argument("--repeat", type=int, default=1, help="runs per transport; the fastest counts")
     p.add_argument("--out", help="keep the run folders here")
+    p.add_argument("--pingpong", type=int, default=20000, help="round trips of the raw UDP floor")
+    p.add_argument("--echo", help=argparse.SUPPRESS)       # PORT,SIZE,REPLY_SIZE: the ping-pong child
     args = p.parse_args(argv)
+    if args.echo:
+        _echo(*map(int, args.echo.split(",")))
+        return 0
     scenario = load_scenario(args.scenario, duration_s=args.duration)
     root = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench_link_"))
     result: dict = {"scenario": scenario.name, "sim_time_s": scenario.duration_s, "period_s": scenario.period_s,
                     "cpus": os.cpu_count(), "load_avg_1min": os.getloadavg()[0]}
+    floor = result["pingpong_udp_us"] = pingpong(args.pingpong)
     best: dict[str, dict] = {}
     for transport in args.transports.split(","):
         for i in range(args.repeat):
@@ -66,7 +143,13 @@ def main(argv: list[str] | None = None) -> int:
         result[f"final_image_error_{transport}_px"] = s["final_image_error_px"]
         result[f"reason_{transport}"] = s["reason"]
         if s.get("round_trip_us"):
-            result[f"round_trip_{transport}_us"] = {k: round(v, 1) for k, v in s["round_trip_us"].items()}
+            rt = result[f"round_trip_{transport}_us"] = {k: round(v, 1) for k, v in s["round_trip_us"].items()}
+            step = ((s.get("controller_timing") or {}).get("step_us")) or None
+            if step:
+                result[f"controller_step_{transport}_us"] = {k: round(step[k], 1) for k in ("p50", "p99")}
+                overhead = rt["median"] - step["p50"]
+                result[f"overhead_{transport}_us"] = round(overhead, 1)
+                result[f"overhead_ratio_{transport}"] = round(overhead / floor["median"], 1)
         if direct is not None and transport != "direct":
             result[f"ratio_{transport}"] = round(_loop_time(s) / _loop_time(direct), 2)
             a = np.genfromtxt(Path(direct["dir"]) / "trajectory.csv", delimiter=",", names=True)

@@ -18,6 +18,9 @@ link.tlog, controller.log) plus
 - ``hil_image_error.png``: image error over time with the impairment and failsafe events marked;
 - ``controller_stats*.json`` and ``controller*.tlog``: the controller side's own view.
 
+Both tlogs are written at once, chunk by chunk (``tlog_block_s = 0``, :mod:`mavlink_bridge.link`):
+a killed controller loses no frame it logged.
+
 The controller is the library's (``controller:make_controller``) unless ``--factory`` names
 another; ``mavlink_bridge.onboard:hover_controller`` is a light stand-in for link tests.
 """
@@ -65,7 +68,7 @@ class _Peers:
             self.before_restart()
         sfx = "" if i == 0 else f".{i}"
         args = ["--stats", str(self.out / f"controller_stats{sfx}.json"),
-                "--tlog", str(self.out / f"controller{sfx}.tlog"),
+                "--tlog", str(self.out / f"controller{sfx}.tlog"), "--tlog-block-s", "0",
                 "--silence-timeout", repr(self.cfg.silence_timeout_s / self.cfg.speed)]
         gap = self.cfg.setpoint_timeout_s if self.cfg.max_gap_s == "timeout" else self.cfg.max_gap_s
         if gap is not None:
@@ -200,7 +203,7 @@ def run_hil(scenario, out_dir: str | Path, cfg: HilConfig | None = None, progres
     try:
         if cfg.mavlink_out:
             observer = Observer(cfg.mavlink_out, cfg.mavlink_out_rate_hz, VEHICLE_IDS)
-        with Link(imp, LinkConfig(*VEHICLE_IDS, cfg.signing_key, tlog=out / "link.tlog")) as link:
+        with Link(imp, LinkConfig(*VEHICLE_IDS, cfg.signing_key, tlog=out / "link.tlog", tlog_block_s=0.0)) as link:
             peers.start()
             node = PlantNode(link, pcfg)
             node.observer = observer

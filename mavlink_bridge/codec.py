@@ -1,8 +1,10 @@
-"""Pure conversions between plant/controller data and MAVLink message objects (no I/O).
+"""Pure conversions between plant/controller data and MAVLink messages (no I/O).
 
-Everything on the wire is built by pymavlink message classes of the generated helivs dialect
-(:mod:`mavlink_bridge.dialect`); no bytes are assembled here. The field mapping and scalings are
-documented once, in docs/mavlink.md.
+The control loop's messages are given as field values for their prebuilt packers
+(:mod:`mavlink_bridge.wire`: ``(MessageWire, values)`` pairs, values in the XML field order of the
+generated helivs dialect, :mod:`mavlink_bridge.dialect`); the ``*_message`` functions build the
+pymavlink message objects of the same values for everything else. No bytes are assembled here.
+The field mapping and scalings are documented once, in docs/mavlink.md.
 
 Time stamps: a state of simulation time t carries ``time_usec = round(t * 1e6)`` (IMAGE_FEATURES)
 and ``time_boot_ms = round(t * 1e3)`` (ATTITUDE, LOCAL_POSITION_NED). A setpoint echoes the stamp
@@ -17,14 +19,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from controller.types import Command, Measurement
-from mavlink_bridge import dialect
+from mavlink_bridge import wire
 
-mav = dialect.load()
+mav = wire.mav
 
 #: SET_ATTITUDE_TARGET.type_mask of a rate + thrust setpoint: attitude ignored, rates and thrust used.
 RATE_TYPE_MASK = mav.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
 #: Most feature points one IMAGE_FEATURES message holds.
 MAX_FEATURES = 8
+_PAD = (0.0,) * (MAX_FEATURES - 1)
 STATE_MSG_IDS = (mav.MAVLINK_MSG_ID_ATTITUDE, mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
                  mav.MAVLINK_MSG_ID_IMAGE_FEATURES)
 
@@ -181,8 +184,9 @@ def heartbeat(kind: str, active: bool = True, status: int | None = None) -> "mav
                                          0, 0, state, 3)
 
 
-def state_messages(outputs: dict, t: float) -> list:
-    """Plant outputs at time t -> [ATTITUDE, LOCAL_POSITION_NED, IMAGE_FEATURES].
+def state_fields(outputs: dict, t: float) -> tuple:
+    """Plant outputs at time t -> ((wire.ATTITUDE, values), (wire.LOCAL_POSITION_NED, values),
+    (wire.IMAGE_FEATURES, values)), the state of one step for :meth:`Link.send_wire`.
 
     Parameters
     ----------
@@ -194,12 +198,15 @@ def state_messages(outputs: dict, t: float) -> list:
     """
     o = outputs
     ms = int(round(t * 1e3))
-    att = mav.MAVLink_attitude_message(ms, o["phi"], o["theta"], o["psi"], o["p"], o["q"], o["r"])
-    pos = mav.MAVLink_local_position_ned_message(ms, o["x"], o["y"], o["z"], o["vx"], o["vy"], o["vz"])
-    pad = [0.0] * (MAX_FEATURES - 1)
-    feat = mav.MAVLink_image_features_message(
-        stamp_usec(t), [o["img_u"]] + pad, [o["img_v"]] + pad, 0, 1, 1 if o["visible"] > 0.5 else 0)
-    return [att, pos, feat]
+    return ((wire.ATTITUDE, (ms, o["phi"], o["theta"], o["psi"], o["p"], o["q"], o["r"])),
+            (wire.LOCAL_POSITION_NED, (ms, o["x"], o["y"], o["z"], o["vx"], o["vy"], o["vz"])),
+            (wire.IMAGE_FEATURES, (stamp_usec(t), [o["img_u"], *_PAD], [o["img_v"], *_PAD], 0, 1,
+                                   1 if o["visible"] > 0.5 else 0)))
+
+
+def state_messages(outputs: dict, t: float) -> list:
+    """:func:`state_fields` as pymavlink objects: [ATTITUDE, LOCAL_POSITION_NED, IMAGE_FEATURES]."""
+    return [w.cls(*values) for w, values in state_fields(outputs, t)]
 
 
 def measurement(att, pos, feat) -> Measurement:
@@ -219,37 +226,52 @@ def measurement(att, pos, feat) -> Measurement:
     )
 
 
-def setpoint_message(cmd: Command, stamp: int, mode: str, limits: SetpointLimits,
-                     target: tuple[int, int]):
-    """Controller Command -> setpoint message answering the state stamped ``stamp`` [us].
+def setpoint_fields(cmd: Command, stamp: int, mode: str, limits: SetpointLimits,
+                    target: tuple[int, int]) -> tuple:
+    """Controller Command -> (MessageWire, values) of the setpoint answering the state stamped
+    ``stamp`` [us].
 
     Torque mode: THRUST_TORQUE_SETPOINT(thrust = u [N], tau [N]). Rate mode: SET_ATTITUDE_TARGET
     with type_mask = 128 (attitude ignored), body rates = cmd.rates_sp [rad/s], thrust = u /
     limits.thrust_max_n, q = identity (ignored), time_boot_ms = stamp // 1000.
     """
     if mode == "torque":
-        return mav.MAVLink_thrust_torque_setpoint_message(stamp, cmd.u, list(map(float, cmd.tau)), *target)
+        tau = cmd.tau
+        return wire.THRUST_TORQUE_SETPOINT, (stamp, float(cmd.u), [float(tau[0]), float(tau[1]), float(tau[2])],
+                                             *target)
     if mode == "rate":
         p, q, r = (float(v) for v in cmd.rates_sp)
-        return mav.MAVLink_set_attitude_target_message(
-            stamp // 1000, *target, RATE_TYPE_MASK, [1.0, 0.0, 0.0, 0.0], p, q, r,
-            cmd.u / limits.thrust_max_n)
+        return wire.SET_ATTITUDE_TARGET, (stamp // 1000, *target, RATE_TYPE_MASK, [1.0, 0.0, 0.0, 0.0], p, q, r,
+                                          cmd.u / limits.thrust_max_n)
     raise ValueError(f"unknown controller mode {mode!r} (torque|rate)")
 
 
-def diagnostics_message(diag: dict | tuple, stamp: int):
-    """Controller diagnostics -> IBVS_DIAGNOSTICS (NaN where the controller has none).
+def setpoint_message(cmd: Command, stamp: int, mode: str, limits: SetpointLimits,
+                     target: tuple[int, int]):
+    """:func:`setpoint_fields` as a pymavlink object."""
+    w, values = setpoint_fields(cmd, stamp, mode, limits, target)
+    return w.cls(*values)
+
+
+def diagnostics_fields(diag: dict | tuple, stamp: int) -> tuple:
+    """Controller diagnostics -> (wire.IBVS_DIAGNOSTICS, values) (NaN where the controller has
+    none).
 
     ``diag`` is a ``diagnostics()`` dict or the (theta_hat_norm, e_norm, e1_u, e1_v) tuple of a
     controller's ``trace()``.
     """
     if isinstance(diag, tuple):
-        return mav.MAVLink_ibvs_diagnostics_message(stamp, float(diag[0]), float(diag[1]),
-                                                    [float(diag[2]), float(diag[3])])
+        return wire.IBVS_DIAGNOSTICS, (stamp, float(diag[0]), float(diag[1]), [float(diag[2]), float(diag[3])])
     e1 = diag.get("e1")
     e1 = [float(e1[0]), float(e1[1])] if e1 is not None else [math.nan, math.nan]
-    return mav.MAVLink_ibvs_diagnostics_message(stamp, float(diag.get("theta_hat_norm", math.nan)),
-                                                float(diag.get("e_norm", math.nan)), e1)
+    return wire.IBVS_DIAGNOSTICS, (stamp, float(diag.get("theta_hat_norm", math.nan)),
+                                   float(diag.get("e_norm", math.nan)), e1)
+
+
+def diagnostics_message(diag: dict | tuple, stamp: int):
+    """:func:`diagnostics_fields` as a pymavlink object."""
+    w, values = diagnostics_fields(diag, stamp)
+    return w.cls(*values)
 
 
 def diagnostics_from_message(msg) -> dict:
@@ -277,24 +299,29 @@ def decode_setpoint(msg, limits: SetpointLimits, us: tuple[int, int]) -> Setpoin
     mid = msg.get_msgId()
     if mid not in (mav.MAVLINK_MSG_ID_THRUST_TORQUE_SETPOINT, mav.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET):
         return "not_a_setpoint"
-    if (msg.target_system, msg.target_component) != us:
+    if msg.target_system != us[0] or msg.target_component != us[1]:
         return "wrong_target"
+    isfinite = math.isfinite
     if mid == mav.MAVLINK_MSG_ID_THRUST_TORQUE_SETPOINT:
-        u, tau = float(msg.thrust), np.array(msg.tau, dtype=float)
-        if not (math.isfinite(u) and np.isfinite(tau).all()):
+        u = msg.thrust
+        t0, t1, t2 = msg.tau
+        if not (isfinite(u) and isfinite(t0) and isfinite(t1) and isfinite(t2)):
             return "non_finite"
         if not 0.0 <= u <= limits.thrust_max_n:
             return "thrust_out_of_range"
-        if (np.abs(tau) > np.asarray(limits.tau_max)).any():
+        m0, m1, m2 = limits.tau_max
+        if abs(t0) > m0 or abs(t1) > m1 or abs(t2) > m2:
             return "tau_out_of_range"
-        return Setpoint(int(msg.time_usec), u, tau, None)
-    rates = np.array((msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate), dtype=float)
+        return Setpoint(int(msg.time_usec), float(u), np.array((t0, t1, t2), dtype=float), None)
+    p, q, r, thrust = msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate, msg.thrust
     if msg.type_mask != RATE_TYPE_MASK:
         return "bad_type_mask"
-    if not (math.isfinite(msg.thrust) and np.isfinite(rates).all()):
+    if not (isfinite(thrust) and isfinite(p) and isfinite(q) and isfinite(r)):
         return "non_finite"
-    if not 0.0 <= msg.thrust <= 1.0:
+    if not 0.0 <= thrust <= 1.0:
         return "thrust_out_of_range"
-    if (np.abs(rates) > limits.rate_max_rad_s).any():
+    rmax = limits.rate_max_rad_s
+    if abs(p) > rmax or abs(q) > rmax or abs(r) > rmax:
         return "rate_out_of_range"
-    return Setpoint(int(msg.time_boot_ms) * 1000, float(msg.thrust) * limits.thrust_max_n, None, rates)
+    return Setpoint(int(msg.time_boot_ms) * 1000, float(thrust) * limits.thrust_max_n, None,
+                    np.array((p, q, r), dtype=float))

@@ -8,8 +8,8 @@ works against an autopilot that streams those messages.
 
 Clock: the message stamps. When an ATTITUDE, a LOCAL_POSITION_NED and an IMAGE_FEATURES have all
 arrived since the last step (a complete state), the controller steps at t =
-IMAGE_FEATURES.time_usec / 1e6 and sends the setpoint, then (a chunk of its own, so the plant
-need not wait for it) IBVS_DIAGNOSTICS, both echoing that stamp. A state whose stamp is not newer than the last step's (the plant repeating t = 0 at start) gets the last
+IMAGE_FEATURES.time_usec / 1e6 and sends the setpoint and IBVS_DIAGNOSTICS in one chunk (one
+datagram), both echoing that stamp. A state whose stamp is not newer than the last step's (the plant repeating t = 0 at start) gets the last
 setpoint again and does not step the controller, so runs are reproducible. Everything already
 waiting on the link is read before stepping, and only the newest complete state is stepped on: a
 controller that fell behind (a CPU stall in real time) answers the present, not a backlog
@@ -36,7 +36,8 @@ Logged as ``gap_clamped``. None (the default) = off; a run without gaps is unaff
 
 Timing and statistics (``stats_path``): the compute time of each step (complete state in ->
 setpoint handed to the transport; wall clock, and the same span in this thread's CPU time, which
-other processes taking the CPU do not lengthen) and of ``controller.step`` alone are kept; a JSON snapshot
+other processes taking the CPU do not lengthen) and of the controller library's calls alone
+(``step_us``: ``controller.step`` and its ``trace()`` / ``diagnostics()``) are kept; a JSON snapshot
 (percentiles, link counts, events) is written atomically every 0.5 s and at exit, so a
 killed controller leaves its statistics up to the last half second.
 
@@ -127,14 +128,15 @@ class ControllerNode:
         self.ready: dict | None = None       # the newest complete state, stepped on after the batch
         self.states_skipped = 0              # complete states superseded before they were stepped on
         self.last_stamp = -1
-        self.last_reply: tuple = ()
+        self.last_reply: tuple = ()         # the (MessageWire, values) parts answering last_stamp
+        self._trace = getattr(controller, "trace", None)    # the cheap per-step diagnostics, if offered
         self.steps = 0
         self.pending_intervals: dict[int, int] = {}      # message id -> requests sent
         self.message = ""
         self.compute_us = Samples()          # per step: complete state -> setpoint sent, us
         self.compute_cpu_us = Samples()      # the same span in CPU time of this thread, us (not
                                              # lengthened by other processes taking the CPU)
-        self.step_us = Samples()             # per step: controller.step alone, us
+        self.step_us = Samples()             # per step: controller.step + trace/diagnostics alone, us
         self._over = {"compute_us": 0, "compute_cpu_us": 0, "step_us": 0}   # steps longer than the period
         self.events: list[dict] = BoundedLog()
         self.clock_offset = 0.0              # s the controller's clock lags the stamps (max_gap_s)
@@ -215,7 +217,7 @@ class ControllerNode:
         stamp = int(feat.time_usec)
         if stamp <= self.last_stamp:
             if stamp == self.last_stamp and self.last_reply:
-                self.link.send(*self.last_reply)
+                self.link.send_wire(*self.last_reply)
             elif stamp < self.last_stamp:
                 self.link.reject("stale_state")
             return None
@@ -242,21 +244,21 @@ class ControllerNode:
         if self.clock_offset:
             t_ctrl = meas.t - self.clock_offset
             meas = dataclasses.replace(meas, t=t_ctrl)
-        cmd = self.ctrl.step(t_ctrl, meas)
         t1 = time.perf_counter()
+        cmd = self.ctrl.step(t_ctrl, meas)
+        diag = (self._trace() if self._trace is not None else self.ctrl.diagnostics()) if self.cfg.diagnostics else None
+        t2 = time.perf_counter()
         if not all(math.isfinite(v) for v in (cmd.u, *cmd.tau, *cmd.rates_sp)):
             return self._exit(EXIT_BAD_COMMAND, f"controller produced a non-finite command at t = "
                                                 f"{meas.t:.3f} s; nothing sent")
-        reply = [codec.setpoint_message(cmd, stamp, self.cfg.mode, self.cfg.limits, self.cfg.target)]
-        self.link.send(*reply)             # first, so that the plant steps while we do the rest
+        reply = (codec.setpoint_fields(cmd, stamp, self.cfg.mode, self.cfg.limits, self.cfg.target),)
+        if diag is not None:
+            reply += (codec.diagnostics_fields(diag, stamp),)
+        self.link.send_wire(*reply)        # one chunk: the setpoint, then its diagnostics
         self._time("compute_us", (time.perf_counter() - t0) * 1e6)
         self._time("compute_cpu_us", (time.thread_time() - c0) * 1e6)
-        self._time("step_us", (t1 - t0) * 1e6)
-        if self.cfg.diagnostics:
-            trace = getattr(self.ctrl, "trace", None)      # the cheap per-step subset, if offered
-            reply.append(codec.diagnostics_message(trace() if trace else self.ctrl.diagnostics(), stamp))
-            self.link.send(reply[-1])
-        self.last_stamp, self.last_reply = stamp, tuple(reply)
+        self._time("step_us", (t2 - t1) * 1e6)
+        self.last_stamp, self.last_reply = stamp, reply
         self.steps += 1
         return None
 

@@ -14,11 +14,15 @@ The controller process gets its (ControllerConfig, period) pickled over its stdi
 process can write to it) and the signing key, if any, in the environment (not on its command
 line). It runs in its own session (process group); when the plant node ends (completed, diverged,
 failsafe, error or Ctrl-C) the controller is given ``grace_s`` to exit on the vehicle's final
-HEARTBEAT, then its whole group is terminated, then killed. Its output goes to DIR/controller.log.
+HEARTBEAT, then its whole group is terminated, then killed. Its output goes to DIR/controller.log,
+its statistics (:meth:`ControllerNode.stats`) to DIR/controller_stats.json; summary.json gets
+their timing as ``controller_timing`` (``step_us``: the controller library's calls per step,
+``compute_us`` / ``compute_cpu_us``: complete state in -> setpoint sent; percentiles in us).
 """
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import pickle
 import signal
@@ -43,6 +47,14 @@ mav = codec.mav
 VEHICLE_IDS = (1, mav.MAV_COMP_ID_AUTOPILOT1)
 CONTROLLER_IDS = (1, mav.MAV_COMP_ID_ONBOARD_COMPUTER)
 SERIAL_BAUD = 921600
+
+
+_TIMING = ("step_us", "compute_us", "compute_cpu_us")
+
+
+def controller_timing(stats: dict | None) -> dict | None:
+    """The timing entries of a controller node's :meth:`ControllerNode.stats` (None: no stats)."""
+    return None if stats is None else {k: stats.get(k) for k in _TIMING}
 
 
 class ControllerProcess:
@@ -129,7 +141,8 @@ class ControllerThread:
 
     def stop(self, grace_s: float) -> dict:
         self.thread.join(grace_s)
-        return {"controller_exit_code": self.status, "controller_message": self.node.message}
+        return {"controller_exit_code": self.status, "controller_message": self.node.message,
+                "controller_timing": controller_timing(self.node.stats())}
 
 
 def run_cosim(scenario, out_dir: str | Path, transport: str = "udp", mode: str = "lockstep",
@@ -182,6 +195,8 @@ def run_cosim(scenario, out_dir: str | Path, transport: str = "udp", mode: str =
     out.mkdir(parents=True, exist_ok=True)
     tlog = out / "link.tlog"
     tlog.unlink(missing_ok=True)
+    stats_path = out / "controller_stats.json"
+    stats_path.unlink(missing_ok=True)
     cfg = dataclasses.replace(plant_cfg or PlantNodeConfig(), mode=mode, controller_mode=controller_mode,
                               controller_ids=CONTROLLER_IDS)
     plant_cfg_link = LinkConfig(*VEHICLE_IDS, signing_key, tlog=tlog)
@@ -209,11 +224,11 @@ def run_cosim(scenario, out_dir: str | Path, transport: str = "udp", mode: str =
                 peer = ControllerThread(theirs, scenario, controller_mode, signing_key, controller_factory)
             else:
                 peer = ControllerProcess(url, scenario, controller_mode, signing_key, out / "controller.log",
-                                          controller_factory)
+                                          controller_factory, ("--stats", str(stats_path)))
             node = PlantNode(link, cfg)
             node.observer = observer
             node.peer_alive = peer.alive
-            node.extra_at_end = lambda: {"transport": transport, **peer.stop(grace_s)}
+            node.extra_at_end = lambda: _peer_end(peer, grace_s, transport, stats_path)
             return node.run(scenario, out, progress=progress, fmu_path=fmu_path, plots=plots,
                             trajectory=trajectory)
     finally:
@@ -223,3 +238,14 @@ def run_cosim(scenario, out_dir: str | Path, transport: str = "udp", mode: str =
             observer.close()
         if slave_fd is not None:
             os.close(slave_fd)
+
+
+def _peer_end(peer, grace_s: float, transport: str, stats_path: Path) -> dict:
+    """The controller's exit (given ``grace_s``) and timing, for summary.json."""
+    end = {"transport": transport, **peer.stop(grace_s)}
+    if "controller_timing" not in end:
+        try:
+            end["controller_timing"] = controller_timing(json.loads(stats_path.read_text()))
+        except (OSError, ValueError):
+            end["controller_timing"] = None     # killed before its first snapshot
+    return end

@@ -30,9 +30,21 @@ valid signature with a fresh timestamp. The HMAC is checked before anything is r
 stream (pymavlink 2.4.50 records a stream's timestamp before it compares the signature, so one
 forged frame with a far-future timestamp would lock the genuine peer out).
 
+Sending: :meth:`Link.send` packs pymavlink message objects (pymavlink's own path);
+:meth:`Link.send_wire` packs the control loop's messages with the prebuilt packers of
+:mod:`mavlink_bridge.wire` (the same bytes, sequence numbers and signing stream). Receiving
+decodes those messages with :mod:`mavlink_bridge.wire` too, into the same pymavlink objects,
+after the same checks; everything else is decoded by pymavlink.
+
 tlog: every frame sent and every frame received (accepted or not) is appended to the tlog as
-pymavlink writes it: an 8-byte big-endian wall-clock time in us, then the raw frame. The file is
-unbuffered, one write per batch, so a crash loses nothing written before it.
+pymavlink writes it: an 8-byte big-endian wall-clock time in us, then the raw frame. The records
+are collected in memory and written in blocks: when :data:`TLOG_BLOCK_BYTES` have gathered, when
+the oldest record waiting is ``LinkConfig.tlog_block_s`` (default :data:`TLOG_BLOCK_S`) old at
+the next record, and on :meth:`Link.close` (which the nodes' ``with`` blocks reach on every
+exception, Ctrl-C and SIGTERM). A hard crash (SIGKILL, power loss) loses at most the unwritten
+block: less than :data:`TLOG_BLOCK_BYTES`, and only records from within ``tlog_block_s`` before
+the last one. ``tlog_block_s = 0`` writes every chunk's records at once (a crash loses nothing
+logged; ``helivs hil`` does this, a rehearsal of a real flight).
 """
 from __future__ import annotations
 
@@ -45,18 +57,26 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from mavlink_bridge import dialect
+from mavlink_bridge import wire
 from run_core.userfiles import read_user_file
 
-mav = dialect.load()
+mav = wire.mav
 _SIGNED = mav.MAVLINK_IFLAG_SIGNED
 _V1, _V2 = mav.PROTOCOL_MARKER_V1, mav.PROTOCOL_MARKER_V2
 _SIG_LEN = mav.MAVLINK_SIGNATURE_BLOCK_LEN
 _EPOCH_2015 = 1420070400          # signing timestamps count 10 us units since 2015-01-01 UTC
 _NEW_STREAM_LAG = 6000 * 1000     # pymavlink: a new stream may be at most 60 s behind our clock
 _HEARTBEAT = mav.MAVLINK_MSG_ID_HEARTBEAT
-_CRC_EXTRA = {mid: cls.crc_extra for mid, cls in mav.mavlink_map.items()}
+_CRC_EXTRA = {mid: bytes((cls.crc_extra,)) for mid, cls in mav.mavlink_map.items()}   # as CRC input
+_WIRE = wire.BY_ID
+_mcrf4xx = wire.mcrf4xx
+_TLOG_STAMP = struct.Struct(">Q")
 KEY_ENV = "HELIVS_MAVLINK_KEY"
+#: the tlog is written when this many bytes are waiting, B
+TLOG_BLOCK_BYTES = 65536
+#: default ``LinkConfig.tlog_block_s``: the tlog is also written when the oldest record waiting is
+#: this old at the next record, s
+TLOG_BLOCK_S = 0.25
 #: what a ground station sends: counted apart (``gcs_messages``) when it comes from other ids
 GCS_MESSAGES = frozenset(getattr(mav, "MAVLINK_MSG_ID_" + n) for n in (
     "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET", "PARAM_EXT_REQUEST_LIST",
@@ -135,6 +155,9 @@ class LinkConfig:
         Accept MAVLink 1 frames (unsigned links only: MAVLink 1 has no signature). Default: rejected.
     signing_window_s : float
         Largest lead of a signed frame's timestamp over our wall clock, s.
+    tlog_block_s : float
+        Longest a tlog record waits in memory before the block holding it is written, s (measured
+        at the next record; module docstring); 0 = written at once.
     """
 
     sysid: int
@@ -144,6 +167,7 @@ class LinkConfig:
     tlog: Path | None = None
     allow_mavlink1: bool = False
     signing_window_s: float = 60.0
+    tlog_block_s: float = TLOG_BLOCK_S
 
 
 class _VerifiedMAVLink(mav.MAVLink):
@@ -189,7 +213,9 @@ class Link:
             s.secret_key, s.sign_outgoing, s.link_id = cfg.signing_key, True, cfg.link_id
             s.timestamp = signing_clock()
             s.allow_unsigned_callback = lambda _mav, _msgid: False
-        self._tlog = open(cfg.tlog, "ab", buffering=0) if cfg.tlog else None
+        self._tlog = open(cfg.tlog, "ab") if cfg.tlog else None
+        self._tlog_buf = bytearray()
+        self._tlog_since = 0.0             # wall clock of the oldest record in _tlog_buf, s
         self.rejections: collections.Counter[str] = collections.Counter()
         self.frames_sent = 0
         self.frames_received = 0
@@ -234,6 +260,16 @@ class Link:
         frames, self._out.frames = self._out.frames, []
         self.frames_sent += len(frames)
         self._log(frames)
+        self.transport.send(b"".join(frames))
+
+    def send_wire(self, *parts) -> None:
+        """Pack ``parts``, each a (:class:`mavlink_bridge.wire.MessageWire`, values) pair (values
+        in the message's XML field order), with the prebuilt packers and send them as one chunk."""
+        mavlink = self.mav
+        frames = [w.pack(mavlink, values) for w, values in parts]
+        self.frames_sent += len(frames)
+        if self._tlog is not None:
+            self._log(frames)
         self.transport.send(b"".join(frames))
 
     def poll(self, timeout: float) -> list:
@@ -336,8 +372,7 @@ class Link:
         if extra is None:
             return "unknown_id"
         end = len(frame) - (_SIG_LEN if signed else 0)
-        crc = mav.x25crc(frame[1:end - 2] + bytes((extra,))).crc
-        if crc != frame[end - 2] | (frame[end - 1] << 8):
+        if _mcrf4xx(extra, _mcrf4xx(frame[1:end - 2], 0xFFFF)) != frame[end - 2] | (frame[end - 1] << 8):
             return "bad_crc"
         if hlen == 6 and not self.cfg.allow_mavlink1:
             return "mavlink1"
@@ -351,7 +386,11 @@ class Link:
             if mid == _HEARTBEAT:
                 return "foreign_heartbeat"
             return "gcs" if mid in GCS_MESSAGES else "wrong_source"
-        self.mav.verdict = bool(signed) and self._key is not None
+        verified = bool(signed) and self._key is not None
+        w = _WIRE.get(mid)
+        if w is not None and hlen == 10:
+            return w.decode(frame, signed, verified)
+        self.mav.verdict = verified
         try:
             m = self.mav.decode(bytearray(frame))
         except Exception:  # noqa: BLE001 - pymavlink raises MAVError and, on odd payloads, others
@@ -383,13 +422,32 @@ class Link:
         return None
 
     def _log(self, frames: list[bytes]) -> None:
-        if self._tlog is not None and frames:
-            stamp = struct.pack(">Q", int(time.time() * 1e6))
-            self._tlog.write(b"".join(stamp + f for f in frames))
+        if self._tlog is None or not frames:
+            return
+        now = time.time()
+        stamp = _TLOG_STAMP.pack(int(now * 1e6))
+        buf = self._tlog_buf
+        if not buf:
+            self._tlog_since = now
+        for f in frames:
+            buf += stamp
+            buf += f
+        if len(buf) >= TLOG_BLOCK_BYTES or now - self._tlog_since >= self.cfg.tlog_block_s:
+            self.flush()
+
+    def flush(self) -> None:
+        """Write the tlog records still waiting (module docstring)."""
+        if self._tlog is not None and self._tlog_buf:
+            self._tlog.write(self._tlog_buf)
+            self._tlog.flush()
+            self._tlog_buf = bytearray()
 
     def close(self) -> None:
-        """Close the transport and the tlog (idempotent)."""
-        self.transport.close()
-        if self._tlog is not None:
-            self._tlog.close()
-            self._tlog = None
+        """Close the transport, write what the tlog still holds and close it (idempotent)."""
+        try:
+            self.transport.close()
+        finally:
+            if self._tlog is not None:
+                self.flush()
+                self._tlog.close()
+                self._tlog = None

@@ -315,17 +315,16 @@ class PlantNode:
             self.observer.tick(now)
 
     # --- publishing ----------------------------------------------------------------------
-    def publish(self, outputs: dict, t: float, heartbeat: bool) -> int:
-        """Send the state of time t [s] (one chunk); returns its stamp [us]."""
+    def publish(self, outputs: dict, t: float) -> int:
+        """Send the state of time t [s] (ATTITUDE, LOCAL_POSITION_NED, IMAGE_FEATURES in one
+        chunk); returns its stamp [us]."""
         stamp = codec.stamp_usec(t)
         if self.occluded is not None and self.occluded(t):
             outputs = {**outputs, "visible": 0.0}
-        msgs = codec.state_messages(outputs, t)
-        if heartbeat:
-            msgs.insert(0, codec.heartbeat("vehicle"))
+        parts = codec.state_fields(outputs, t)
         self.published = stamp
         self.sent_at = {stamp: time.perf_counter()}
-        self.link.send(*msgs)
+        self.link.send_wire(*parts)
         return stamp
 
     # --- the setpoint timeout (real time) -------------------------------------------------
@@ -371,7 +370,7 @@ class PlantNode:
                          time.perf_counter() - start, self.cfg.startup_timeout_s)
                 next_note += 5.0
             self.tick()
-            self.publish(outputs, 0.0, heartbeat=False)
+            self.publish(outputs, 0.0)
             if self.wait_setpoint(0, 0.1) is not None:
                 return
             if self.peer_alive is not None and not self.peer_alive():
@@ -386,7 +385,8 @@ class PlantNode:
 
         ``fmu_path`` (FMI 2.0 or 3.0; default ``fmu_plant.ensure_fmu()``), ``plots`` and ``trajectory`` as in
         run_core.direct.run_direct. In lockstep the row of step k is written while the controller
-        computes step k + 1 (when its IBVS_DIAGNOSTICS arrives), so recording overlaps the other process.
+        computes step k + 1 (once the state of k + 1 is out and IBVS_DIAGNOSTICS of k has arrived),
+        so recording overlaps the other process.
         """
         for name in ("input_delay_s", "pixel_noise_px"):
             if getattr(scenario, name, 0.0):
@@ -458,7 +458,7 @@ class PlantNode:
             self.t_now = t
             self.tick()
             if not lockstep and (self.failsafe is None or self._recover) and k > 0:
-                self.publish(y, t, heartbeat=False)
+                self.publish(y, t)
             sp = self._setpoint_or_failsafe(t, y)
             fs = self.failsafe
             if fs is not None and t - fs.t_fire_s >= cfg.failsafe.duration_s - 0.5 * h:
@@ -467,8 +467,8 @@ class PlantNode:
             if sp is not None and not lockstep:
                 self.ages.add((t - sp.stamp_usec / 1e6) * 1e3)
             cmd = self._command(sp, vehicle, y, t)
-            if lockstep and sp is not None and sp.stamp_usec not in self.diags:
-                self._pending = (t, y, cmd, sp.stamp_usec)
+            if lockstep and sp is not None:
+                self._pending = (t, y, cmd, sp.stamp_usec)    # written once the next state is out
             else:
                 self._record(t, y, cmd, None if sp is None else self.diags.get(sp.stamp_usec))
             if k == n_steps:
@@ -481,7 +481,9 @@ class PlantNode:
             y = self.y_now = plant.outputs()
             bad = divergence_reason(y)
             if lockstep and self.failsafe is None and bad is None:
-                self.publish(y, t + h, heartbeat=False)
+                self.publish(y, t + h)
+                if self._pending is not None and self._pending[3] in self.diags:
+                    self._flush()          # while the controller computes the next step
         return False, "completed"
 
     @property
@@ -541,16 +543,18 @@ class PlantNode:
             self._progress(t, err)
 
     def _flush(self, diag: dict | None = None) -> None:
-        """Write the deferred row of the last lockstep step (with its diagnostics, if any)."""
+        """Write the deferred row of the last lockstep step with ``diag``, else with its
+        diagnostics received so far (if any)."""
         if self._pending is not None:
-            t, y, cmd, _ = self._pending
+            t, y, cmd, stamp = self._pending
             self._pending = None
-            self._record(t, y, cmd, diag)
+            self._record(t, y, cmd, diag if diag is not None else self.diags.get(stamp))
 
     def _settle(self) -> None:
         """Give the deferred row's diagnostics up to 1 s to arrive, then write it."""
         deadline = time.perf_counter() + 1.0
-        while self._pending is not None and self.diag_seen and time.perf_counter() < deadline:
+        while (self._pending is not None and self.diag_seen and self._pending[3] not in self.diags
+               and time.perf_counter() < deadline):
             self.service(min(deadline - time.perf_counter(), _WAIT_SLICE_S))
             self.tick()
         self._flush()

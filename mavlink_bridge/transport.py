@@ -21,7 +21,8 @@ has confirmed it (``confirm_source``: the datagram held a frame that parsed, cam
 expected ids and, with signing on, verified; :mod:`mavlink_bridge.link`). A ``udpout`` socket
 has its peer from the URL and drops datagrams from any other address, counted as
 ``wrong_address`` through ``on_reject`` (the link sets it). ``recv(0)`` costs one non-blocking
-``recvfrom`` (no ``select``), so a link can drain a flood cheaply.
+``recvfrom`` (no ``select``), so a link can drain a flood cheaply; ``recv(timeout)`` one ``poll``
+on a prebuilt poll object, then that ``recvfrom``.
 """
 from __future__ import annotations
 
@@ -94,6 +95,8 @@ class UdpTransport(_Closing):
     def __init__(self, host: str, port: int, listen: bool):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        self._poller = select.poll()
+        self._poller.register(self.sock, select.POLLIN)
         self.peer: tuple[str, int] | None = None
         if listen:
             bind_or_explain(self.sock, host, port, "UDP", "the MAVLink link")
@@ -134,16 +137,11 @@ class UdpTransport(_Closing):
         udpout: a datagram from another address than the peer is dropped and counted
         (``wrong_address``); ``b""`` is returned (something was read, nothing to parse).
         """
+        if timeout > 0 and not self._poller.poll(timeout * 1e3):
+            return None
         try:
             data, addr = self.sock.recvfrom(self.max_datagram, socket.MSG_DONTWAIT)
-        except (BlockingIOError, InterruptedError):
-            if timeout <= 0 or not select.select([self.sock], [], [], timeout)[0]:
-                return None
-            try:
-                data, addr = self.sock.recvfrom(self.max_datagram, socket.MSG_DONTWAIT)
-            except OSError:
-                return None
-        except OSError:
+        except OSError:            # nothing waiting (BlockingIOError), or an ICMP error
             return None
         self.datagrams_received += 1
         if not self.listen and addr != self.peer:

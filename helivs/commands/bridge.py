@@ -84,7 +84,8 @@ def _run(args: argparse.Namespace) -> int:
                           setpoint_timeout_s=args.setpoint_timeout, startup_timeout_s=args.startup_timeout)
     observer = open_observer(args)
     try:
-        with Link(transport, LinkConfig(args.sysid, args.compid, key, tlog=out / "link.tlog")) as link:
+        with Link(transport, LinkConfig(args.sysid, args.compid, key, tlog=out / "link.tlog",
+                                        tlog_block_s=args.tlog_block_s)) as link:
             node = PlantNode(link, cfg)
             node.observer = observer
             summary = node.run(scenario, out, fmu_path=fmu)

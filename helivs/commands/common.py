@@ -14,7 +14,7 @@ from pathlib import Path
 
 from fmu_plant import ensure_fmu
 from run_core.outdir import fresh_out_dir, prepare_out_dir
-from mavlink_bridge.link import KEY_ENV, Link, LinkConfig, load_key
+from mavlink_bridge.link import KEY_ENV, TLOG_BLOCK_S, Link, LinkConfig, load_key
 from mavlink_bridge.observer import Observer
 from mavlink_bridge.transport import open_transport
 
@@ -227,6 +227,9 @@ def add_link_options(p: argparse.ArgumentParser, sysid: int, compid: int) -> Non
     p.add_argument("--allow-mavlink1", action="store_true",
                    help="also accept MAVLink 1 frames on an unsigned link (default: rejected, counted "
                         "as mavlink1)")
+    p.add_argument("--tlog-block-s", type=float, default=TLOG_BLOCK_S, metavar="S",
+                   help="write the tlog in blocks, a record waiting at most about S s (default: "
+                        "%(default)s; 0: every record at once, so a hard crash loses none)")
 
 
 def add_signing_options(p: argparse.ArgumentParser) -> None:
@@ -245,4 +248,5 @@ def open_link(args: argparse.Namespace, tlog: Path | None) -> Link:
     if tlog is not None:
         tlog.unlink(missing_ok=True)
     return Link(open_transport(args.connect), LinkConfig(args.sysid, args.compid, key, tlog=tlog,
-                                                         allow_mavlink1=getattr(args, "allow_mavlink1", False)))
+                                                         allow_mavlink1=getattr(args, "allow_mavlink1", False),
+                                                         tlog_block_s=args.tlog_block_s))

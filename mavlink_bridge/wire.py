@@ -1,0 +1,164 @@
+"""Prebuilt ``struct`` packers and parsers for the messages of the control loop.
+
+pymavlink's generic path costs ~6-10 us per message and side (message objects, header objects,
+per-call field loops); the lockstep loop moves five messages per step. For the few messages of
+the loop (:data:`LOOP_MESSAGES`) this module builds, at import, one :class:`MessageWire` per
+message from the class the generated dialect holds (:mod:`mavlink_bridge.dialect`): message id,
+CRC_EXTRA, the wire-order ``struct`` format, field order and array lengths all come from that
+class (mavgen's output of the XML), and the two per-message functions (field order -> wire order,
+wire order -> field order) are generated from them, so nothing here is typed per field and
+nothing can drift from pymavlink.
+
+A frame packed here is byte for byte the frame pymavlink's ``MAVLink.send`` writes for the same
+message, sequence number and signing state: MAVLink 2 header, payload with trailing zero bytes
+cut (at least one byte kept), CRC-16/MCRF4XX over header and payload and CRC_EXTRA, and, when
+signing, link id + 48-bit timestamp + the first 6 bytes of SHA-256(key + frame so far). The
+sequence number and the signing timestamp are those of the link's pymavlink ``MAVLink`` object
+(advanced the same way: sequence + 1 mod 256, timestamp + 1 per signed frame), so frames from
+here and from pymavlink interleave on one link. :meth:`MessageWire.decode` returns the same
+pymavlink message object pymavlink's ``MAVLink.decode`` would (fields, header, ``_signed``,
+``_link_id``, ``_crc``; ``_msgbuf`` and ``_payload`` as bytes where pymavlink has bytearrays)
+for a frame the link has already checked (length, CRC, signature). ``tests/mavlink_bridge/test_wire.py`` checks both directions against
+pymavlink, unsigned and signed, with random and extreme values.
+"""
+from __future__ import annotations
+
+import hashlib
+import struct
+
+from mavlink_bridge import dialect
+
+mav = dialect.load()
+
+#: the messages of the control loop that get a prebuilt packer and parser (names as in the XML)
+LOOP_MESSAGES = ("HEARTBEAT", "ATTITUDE", "LOCAL_POSITION_NED", "IMAGE_FEATURES",
+                 "THRUST_TORQUE_SETPOINT", "SET_ATTITUDE_TARGET", "IBVS_DIAGNOSTICS")
+_HEADER = struct.Struct("<BBBBBBBHB")        # MAVLink 2 header, as MAVLink_header.pack writes it
+_CRC = struct.Struct("<H")
+_SIGNED = mav.MAVLINK_IFLAG_SIGNED
+_sha256 = hashlib.sha256
+_Header = mav.MAVLink_header
+#: CRC-16/MCRF4XX (data, initial value) -> CRC: the fastcrc function pymavlink uses (its dependency)
+mcrf4xx = mav.mcrf4xx
+
+
+def _generated(name: str, args: list[str], body: str):
+    """Compile ``def name(args): return body`` (the per-message reordering functions)."""
+    scope: dict = {}
+    exec(f"def {name}({', '.join(args)}):\n    return {body}\n", scope)  # noqa: S102 - built from mavgen's tables
+    return scope[name]
+
+
+class MessageWire:
+    """Packer and parser of one message type, derived from its pymavlink class.
+
+    Parameters
+    ----------
+    cls : type
+        A ``MAVLink_*_message`` class of the generated dialect without text (``char``) fields
+        (ValueError otherwise).
+
+    Attributes
+    ----------
+    cls : type
+        That class.
+    msg_id : int
+        Message id.
+    fields : tuple of str
+        Field names in XML order: the order :meth:`pack` takes the values in (the class
+        constructor's order; arrays as sequences of their length).
+    """
+
+    def __init__(self, cls):
+        if "char" in cls.fieldtypes:
+            raise ValueError(f"{cls.msgname}: text fields are left to pymavlink (none in the control loop)")
+        self.cls = cls
+        self.msg_id = cls.id
+        self.fields = tuple(cls.fieldnames)
+        self._struct = cls.unpacker
+        self._size = cls.unpacker.size
+        self._zeros = bytes(cls.unpacker.size)
+        self.crc_extra = bytes((cls.crc_extra,))
+        self._id_lo, self._id_hi = cls.id & 0xFFFF, cls.id >> 16
+        # flat wire-order positions of each field (arrays expanded), from mavgen's tables
+        lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths))   # (wire order)
+        flat, start = {}, 0
+        for name in cls.ordered_fieldnames:
+            n = lengths[name]
+            flat[name] = (start, n)
+            start += max(n, 1)
+        args = [f"a{i}" for i in range(len(self.fields))]
+        wire = []
+        for name in cls.ordered_fieldnames:
+            a, n = args[self.fields.index(name)], flat[name][1]
+            wire.extend([f"{a}[{j}]" for j in range(n)] if n else [a])
+        self._flatten = _generated("flatten", args, "(" + ", ".join(wire) + ",)")
+        values = []
+        for name in self.fields:
+            s, n = flat[name]
+            values.append("[" + ", ".join(f"t[{s + j}]" for j in range(n)) + "]" if n else f"t[{s}]")
+        self._regroup = _generated("regroup", ["t"], "(" + ", ".join(values) + ",)")
+        self._template = {"_fieldnames": cls.fieldnames, "_type": cls.msgname,
+                          "_instance_field": cls.instance_field, "_instance_offset": cls.instance_offset,
+                          "_instances": None, "_link_id": None, "_signed": False}
+
+    def pack(self, mavlink, values: tuple) -> bytes:
+        """One frame of this message with ``values`` (XML field order), as ``mavlink.send`` would
+        write it; advances ``mavlink``'s sequence number (and signing timestamp) the same way.
+
+        Parameters
+        ----------
+        mavlink : pymavlink MAVLink
+            The sending endpoint: source ids, sequence number, signing state.
+        values : tuple
+            Field values in :attr:`fields` order.
+        """
+        payload = self._struct.pack(*self._flatten(*values))
+        plen = len(payload.rstrip(b"\0")) or 1        # MAVLink 2: trailing zeros cut, one byte kept
+        signing = mavlink.signing
+        sign = signing.sign_outgoing
+        frame = _HEADER.pack(253, plen, _SIGNED if sign else 0, 0, mavlink.seq, mavlink.srcSystem,
+                             mavlink.srcComponent, self._id_lo, self._id_hi) + payload[:plen]
+        frame += _CRC.pack(mcrf4xx(self.crc_extra, mcrf4xx(frame[1:], 0xFFFF)))
+        if sign:
+            frame += bytes((signing.link_id,)) + (signing.timestamp & 0xFFFFFFFFFFFF).to_bytes(6, "little")
+            frame += _sha256(signing.secret_key + frame).digest()[:6]
+            signing.timestamp += 1
+        mavlink.seq = (mavlink.seq + 1) % 256
+        mavlink.total_packets_sent += 1
+        mavlink.total_bytes_sent += len(frame)
+        return frame
+
+    def values(self, frame: bytes, signed: bool) -> tuple:
+        """Field values (XML order, arrays as lists) of a checked MAVLink 2 frame of this message."""
+        payload = frame[10:len(frame) - (15 if signed else 2)]
+        if len(payload) < self._size:
+            payload += self._zeros[len(payload):]
+        return self._regroup(self._struct.unpack(payload[:self._size]))
+
+    def decode(self, frame: bytes, signed: bool, verified: bool):
+        """The pymavlink message object of a checked MAVLink 2 frame (length, CRC and, when
+        ``signed``, its signature block present; ``verified``: the signature was checked), equal
+        to what pymavlink's ``MAVLink.decode`` returns for it."""
+        m = self.cls.__new__(self.cls)
+        d = dict(zip(self.fields, self.values(frame, signed)))
+        d.update(self._template)
+        end = len(frame) - (15 if signed else 2)
+        if verified:
+            d["_signed"], d["_link_id"] = True, frame[-13]
+        d["_msgbuf"], d["_payload"], d["_crc"] = frame, frame[6:end], frame[end] | (frame[end + 1] << 8)
+        d["_header"] = _Header(self.msg_id, frame[2], frame[3], frame[1], frame[4], frame[5], frame[6])
+        m.__dict__ = d
+        return m
+
+
+#: message id -> its MessageWire, for :data:`LOOP_MESSAGES`
+BY_ID = {w.msg_id: w for w in (MessageWire(mav.mavlink_map[getattr(mav, "MAVLINK_MSG_ID_" + n)])
+                               for n in LOOP_MESSAGES)}
+ATTITUDE = BY_ID[mav.MAVLINK_MSG_ID_ATTITUDE]
+LOCAL_POSITION_NED = BY_ID[mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED]
+IMAGE_FEATURES = BY_ID[mav.MAVLINK_MSG_ID_IMAGE_FEATURES]
+THRUST_TORQUE_SETPOINT = BY_ID[mav.MAVLINK_MSG_ID_THRUST_TORQUE_SETPOINT]
+SET_ATTITUDE_TARGET = BY_ID[mav.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET]
+IBVS_DIAGNOSTICS = BY_ID[mav.MAVLINK_MSG_ID_IBVS_DIAGNOSTICS]
+HEARTBEAT = BY_ID[mav.MAVLINK_MSG_ID_HEARTBEAT]
