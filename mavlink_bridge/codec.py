@@ -85,30 +85,36 @@ def state_problem(msg, limits: StateLimits) -> str | None:
     None: ``non_finite_state`` (NaN or inf in a field the controller uses), ``state_out_of_range``,
     ``bad_feature_count``."""
     mid = msg.get_msgId()
+    isfinite = math.isfinite
     if mid == mav.MAVLINK_MSG_ID_ATTITUDE:
-        ang = (msg.roll, msg.pitch)
-        rates = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
-        if not all(math.isfinite(v) for v in (*ang, msg.yaw, *rates)):
+        roll, pitch, yaw = msg.roll, msg.pitch, msg.yaw
+        p, q, r = msg.rollspeed, msg.pitchspeed, msg.yawspeed
+        if not (isfinite(roll) and isfinite(pitch) and isfinite(yaw) and isfinite(p) and isfinite(q)
+                and isfinite(r)):
             return "non_finite_state"
-        if (max(map(abs, ang)) > limits.angle_max_rad or abs(msg.yaw) > limits.yaw_max_rad
-                or max(map(abs, rates)) > limits.rate_max_rad_s):
+        amax, rmax = limits.angle_max_rad, limits.rate_max_rad_s
+        if (abs(roll) > amax or abs(pitch) > amax or abs(yaw) > limits.yaw_max_rad
+                or abs(p) > rmax or abs(q) > rmax or abs(r) > rmax):
             return "state_out_of_range"
         return None
     if mid == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-        pos, vel = (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz)
-        if not all(math.isfinite(v) for v in (*pos, *vel)):
+        x, y, z, vx, vy, vz = msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz
+        if not (isfinite(x) and isfinite(y) and isfinite(z) and isfinite(vx) and isfinite(vy)
+                and isfinite(vz)):
             return "non_finite_state"
-        if max(map(abs, pos)) > limits.position_max_m or max(map(abs, vel)) > limits.velocity_max_mps:
+        pmax, vmax = limits.position_max_m, limits.velocity_max_mps
+        if (abs(x) > pmax or abs(y) > pmax or abs(z) > pmax
+                or abs(vx) > vmax or abs(vy) > vmax or abs(vz) > vmax):
             return "state_out_of_range"
         return None
     if mid == mav.MAVLINK_MSG_ID_IMAGE_FEATURES:
         if msg.count > MAX_FEATURES:
             return "bad_feature_count"
         if msg.count >= 1 and msg.visible & 1:
-            px = (msg.u[0], msg.v[0])
-            if not all(math.isfinite(v) for v in px):
+            u, v = msg.u[0], msg.v[0]
+            if not (isfinite(u) and isfinite(v)):
                 return "non_finite_state"
-            if max(map(abs, px)) > limits.pixel_max_px:
+            if abs(u) > limits.pixel_max_px or abs(v) > limits.pixel_max_px:
                 return "state_out_of_range"
         return None
     return "not_a_state"

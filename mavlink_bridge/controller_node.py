@@ -166,17 +166,20 @@ class ControllerNode:
                 self._next_stats = now + 0.5
             # the first chunk within the wait, then whatever else is already waiting
             batch = self.link.drain(min(next_hb - now, 0.05), budget_s=_BATCH_BUDGET_S)
+            contact = False
             for m in batch:
                 if (m.get_srcSystem(), m.get_srcComponent()) != self.cfg.target:
                     self.link.reject("wrong_source")      # (the link filters these already)
                     continue
                 if heard is None:
                     self.pending_intervals = {mid: 0 for mid in _STATE}
-                    next_req = time.monotonic()
-                heard = time.monotonic()
+                    next_req = heard = time.monotonic()
+                contact = True
                 status = self._handle(m)
                 if status is not None:
                     return status
+            if contact:
+                heard = time.monotonic()
             if self.ready is not None:
                 status = self._step()
                 if status is not None:
@@ -248,7 +251,7 @@ class ControllerNode:
         cmd = self.ctrl.step(t_ctrl, meas)
         diag = (self._trace() if self._trace is not None else self.ctrl.diagnostics()) if self.cfg.diagnostics else None
         t2 = time.perf_counter()
-        if not all(math.isfinite(v) for v in (cmd.u, *cmd.tau, *cmd.rates_sp)):
+        if not all(map(math.isfinite, (cmd.u, *cmd.tau, *cmd.rates_sp))):
             return self._exit(EXIT_BAD_COMMAND, f"controller produced a non-finite command at t = "
                                                 f"{meas.t:.3f} s; nothing sent")
         reply = (codec.setpoint_fields(cmd, stamp, self.cfg.mode, self.cfg.limits, self.cfg.target),)

@@ -42,9 +42,10 @@ _Header = mav.MAVLink_header
 mcrf4xx = mav.mcrf4xx
 
 
-def _generated(name: str, args: list[str], body: str):
-    """Compile ``def name(args): return body`` (the per-message reordering functions)."""
-    scope: dict = {}
+def _generated(name: str, args: list[str], body: str, constants: dict | None = None):
+    """Compile ``def name(args): return body`` with ``constants`` as its globals (the
+    per-message reordering functions)."""
+    scope = dict(constants or {})
     exec(f"def {name}({', '.join(args)}):\n    return {body}\n", scope)  # noqa: S102 - built from mavgen's tables
     return scope[name]
 
@@ -93,14 +94,18 @@ class MessageWire:
             a, n = args[self.fields.index(name)], flat[name][1]
             wire.extend([f"{a}[{j}]" for j in range(n)] if n else [a])
         self._flatten = _generated("flatten", args, "(" + ", ".join(wire) + ",)")
-        values = []
+        # the attributes pymavlink's decode gives the message object, from the unpacked tuple t
+        attrs = []
         for name in self.fields:
             s, n = flat[name]
-            values.append("[" + ", ".join(f"t[{s + j}]" for j in range(n)) + "]" if n else f"t[{s}]")
-        self._regroup = _generated("regroup", ["t"], "(" + ", ".join(values) + ",)")
-        self._template = {"_fieldnames": cls.fieldnames, "_type": cls.msgname,
-                          "_instance_field": cls.instance_field, "_instance_offset": cls.instance_offset,
-                          "_instances": None, "_link_id": None, "_signed": False}
+            attrs.append(f"{name!r}: " + ("[" + ", ".join(f"t[{s + j}]" for j in range(n)) + "]" if n else f"t[{s}]"))
+        attrs += ["'_fieldnames': FIELDNAMES", "'_type': TYPE", "'_instance_field': INSTANCE_FIELD",
+                  "'_instance_offset': INSTANCE_OFFSET", "'_instances': None", "'_link_id': None",
+                  "'_signed': False", "'_msgbuf': frame", "'_payload': frame[6:end]",
+                  "'_crc': frame[end] | (frame[end + 1] << 8)"]
+        self._attributes = _generated("attributes", ["t", "frame", "end"], "{" + ", ".join(attrs) + "}", {
+            "FIELDNAMES": cls.fieldnames, "TYPE": cls.msgname, "INSTANCE_FIELD": cls.instance_field,
+            "INSTANCE_OFFSET": cls.instance_offset})
 
     def pack(self, mavlink, values: tuple) -> bytes:
         """One frame of this message with ``values`` (XML field order), as ``mavlink.send`` would
@@ -129,25 +134,19 @@ class MessageWire:
         mavlink.total_bytes_sent += len(frame)
         return frame
 
-    def values(self, frame: bytes, signed: bool) -> tuple:
-        """Field values (XML order, arrays as lists) of a checked MAVLink 2 frame of this message."""
-        payload = frame[10:len(frame) - (15 if signed else 2)]
-        if len(payload) < self._size:
-            payload += self._zeros[len(payload):]
-        return self._regroup(self._struct.unpack(payload[:self._size]))
-
     def decode(self, frame: bytes, signed: bool, verified: bool):
         """The pymavlink message object of a checked MAVLink 2 frame (length, CRC and, when
         ``signed``, its signature block present; ``verified``: the signature was checked), equal
         to what pymavlink's ``MAVLink.decode`` returns for it."""
-        m = self.cls.__new__(self.cls)
-        d = dict(zip(self.fields, self.values(frame, signed)))
-        d.update(self._template)
         end = len(frame) - (15 if signed else 2)
+        payload = frame[10:end]
+        if len(payload) < self._size:                 # trailing zeros were cut: put them back
+            payload += self._zeros[len(payload):]
+        d = self._attributes(self._struct.unpack(payload[:self._size]), frame, end)
         if verified:
             d["_signed"], d["_link_id"] = True, frame[-13]
-        d["_msgbuf"], d["_payload"], d["_crc"] = frame, frame[6:end], frame[end] | (frame[end + 1] << 8)
         d["_header"] = _Header(self.msg_id, frame[2], frame[3], frame[1], frame[4], frame[5], frame[6])
+        m = self.cls.__new__(self.cls)
         m.__dict__ = d
         return m
 
