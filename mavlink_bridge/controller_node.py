@@ -38,8 +38,10 @@ Timing and statistics (``stats_path``): the compute time of each step (complete 
 setpoint handed to the transport; wall clock, and the same span in this thread's CPU time, which
 other processes taking the CPU do not lengthen) and of the controller library's calls alone
 (``step_us``: ``controller.step`` and its ``trace()`` / ``diagnostics()``) are kept; a JSON snapshot
-(percentiles, link counts, events) is written atomically every 0.5 s and at exit, so a
-killed controller leaves its statistics up to the last half second.
+(percentiles, link counts, events) is written atomically every ``stats_interval_s`` (0.5 s) and
+at exit, so a killed controller leaves its statistics up to the last half second. A snapshot
+costs ~10-30 ms (percentiles of up to 2^16 samples per statistic): a lockstep run that needs
+the numbers only at its end sets the interval to 0 (``helivs run`` does).
 
 Exit status: 0 when the vehicle announces the end of the run (HEARTBEAT with MAV_STATE_POWEROFF);
 3 when the vehicle goes silent (``--silence-timeout``) or is never heard (``--startup-timeout``);
@@ -88,6 +90,8 @@ class ControllerNodeConfig:
         Longest stamp gap the controller integrates over, s (module docstring); None = off.
     stats_path : path or None
         Where the JSON statistics snapshot goes (module docstring).
+    stats_interval_s : float
+        Wall-clock time between two snapshots, s; 0 = at exit only.
     """
 
     mode: str = "torque"
@@ -99,6 +103,7 @@ class ControllerNodeConfig:
     limits: codec.SetpointLimits = field(default_factory=codec.SetpointLimits)
     max_gap_s: float | None = None
     stats_path: Path | None = None
+    stats_interval_s: float = 0.5
     #: plausible ranges of the state fields used
     state_limits: codec.StateLimits = field(default_factory=codec.StateLimits)
     #: largest stamp of the first state, s
@@ -161,9 +166,9 @@ class ControllerNode:
             limit = self.cfg.silence_timeout_s if heard is not None else self.cfg.startup_timeout_s
             if now - (heard if heard is not None else start) > limit:
                 return self._exit(EXIT_SILENT, self._silence_text(heard is not None, limit))
-            if self.cfg.stats_path is not None and now >= self._next_stats:
+            if self.cfg.stats_path is not None and self.cfg.stats_interval_s > 0 and now >= self._next_stats:
                 self.write_stats()
-                self._next_stats = now + 0.5
+                self._next_stats = now + self.cfg.stats_interval_s
             # the first chunk within the wait, then whatever else is already waiting
             batch = self.link.drain(min(next_hb - now, 0.05), budget_s=_BATCH_BUDGET_S)
             contact = False
@@ -249,7 +254,9 @@ class ControllerNode:
             meas = dataclasses.replace(meas, t=t_ctrl)
         t1 = time.perf_counter()
         cmd = self.ctrl.step(t_ctrl, meas)
-        diag = (self._trace() if self._trace is not None else self.ctrl.diagnostics()) if self.cfg.diagnostics else None
+        diag = None
+        if self.cfg.diagnostics:
+            diag = self._trace() if self._trace is not None else self.ctrl.diagnostics()
         t2 = time.perf_counter()
         if not all(map(math.isfinite, (cmd.u, *cmd.tau, *cmd.rates_sp))):
             return self._exit(EXIT_BAD_COMMAND, f"controller produced a non-finite command at t = "

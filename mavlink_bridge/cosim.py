@@ -15,7 +15,8 @@ process can write to it) and the signing key, if any, in the environment (not on
 line). It runs in its own session (process group); when the plant node ends (completed, diverged,
 failsafe, error or Ctrl-C) the controller is given ``grace_s`` to exit on the vehicle's final
 HEARTBEAT, then its whole group is terminated, then killed. Its output goes to DIR/controller.log,
-its statistics (:meth:`ControllerNode.stats`) to DIR/controller_stats.json; summary.json gets
+its statistics (:meth:`ControllerNode.stats`) to DIR/controller_stats.json at its exit (no
+periodic snapshots: they would stall the loop; a killed controller leaves none); summary.json gets
 their timing as ``controller_timing`` (``step_us``: the controller library's calls per step,
 ``compute_us`` / ``compute_cpu_us``: complete state in -> setpoint sent; percentiles in us).
 """
@@ -224,7 +225,7 @@ def run_cosim(scenario, out_dir: str | Path, transport: str = "udp", mode: str =
                 peer = ControllerThread(theirs, scenario, controller_mode, signing_key, controller_factory)
             else:
                 peer = ControllerProcess(url, scenario, controller_mode, signing_key, out / "controller.log",
-                                          controller_factory, ("--stats", str(stats_path)))
+                                          controller_factory, ("--stats", str(stats_path), "--stats-interval", "0"))
             node = PlantNode(link, cfg)
             node.observer = observer
             node.peer_alive = peer.alive

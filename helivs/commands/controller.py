@@ -43,7 +43,10 @@ def add_parser(sub) -> None:
     p.add_argument("--tlog", metavar="PATH", help="also log this end's frames to PATH")
     p.add_argument("--stats", metavar="PATH",
                    help="write timing (compute time per step), link counts and events as JSON to PATH, "
-                        "every 0.5 s and at exit")
+                        "every --stats-interval s and at exit")
+    p.add_argument("--stats-interval", type=float, default=0.5, metavar="S",
+                   help="wall-clock seconds between two --stats snapshots; 0: at exit only "
+                        "(default: %(default)s)")
     p.add_argument("--max-gap", type=float, metavar="S",
                    help="after a gap of more than S s between states (an outage), advance the "
                         "controller's clock by S only (default: off)")
@@ -68,7 +71,8 @@ def _run(args: argparse.Namespace) -> int:
     cfg = ControllerNodeConfig(mode=args.mode, target=args.target,
                                period_s=period_s, silence_timeout_s=args.silence_timeout,
                                startup_timeout_s=args.startup_timeout, diagnostics=not args.no_diagnostics,
-                               max_gap_s=args.max_gap, stats_path=Path(args.stats) if args.stats else None)
+                               max_gap_s=args.max_gap, stats_path=Path(args.stats) if args.stats else None,
+                               stats_interval_s=args.stats_interval)
     with open_link(args, Path(args.tlog) if args.tlog else None) as link:
         node = ControllerNode(link, ctrl, cfg)
         status = node.run()

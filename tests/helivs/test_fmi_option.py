@@ -17,7 +17,7 @@ from helivs import cli
 from helivs.cli import build_parser
 
 #: summary entries that measure the machine, not the run
-WALL = {"wall_time_s", "loop_wall_time_s", "round_trip_us"}
+WALL = {"wall_time_s", "loop_wall_time_s", "round_trip_us", "controller_timing"}
 
 
 def _run(tmp_path: Path, fmi: int, *extra: str) -> tuple[dict, bytes]:

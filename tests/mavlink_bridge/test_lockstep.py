@@ -45,6 +45,9 @@ def test_every_run_completes_with_a_clean_link(runs):
         assert s["steps"] == round(DURATION / 0.002) and s["rejected_messages"] == 0, name
         assert s["controller_exit_code"] == 0 and s["failsafe"] is None, name
         assert s["round_trip_us"]["n"] == s["steps"] + 1
+        timing = s["controller_timing"]              # measured in the controller process / thread
+        assert timing["step_us"]["n"] == s["steps"] + 1, name
+        assert 0 < timing["step_us"]["p50"] <= timing["compute_us"]["p50"], name
         assert json.loads((d / "summary.json").read_text()) == s
         assert (d / "link.tlog").stat().st_size > 0 and list(d.glob("*.png"))
 

@@ -5,12 +5,15 @@ from __future__ import annotations
 
 import math
 import random
+import time
 
 import pytest
 
-from mavlink_bridge import wire
+from mavlink_bridge import codec, wire
+from mavlink_bridge.cosim import ControllerProcess
 from mavlink_bridge.link import Link, LinkConfig
-from mavlink_bridge.transport import MemoryTransport
+from mavlink_bridge.transport import MemoryTransport, UdpTransport
+from run_core.scenario import load_scenario
 
 mav = wire.mav
 KEY = bytes(range(7, 39))
@@ -172,3 +175,39 @@ def test_a_bad_frame_inside_a_datagram_is_counted_and_spares_the_others():
         assert [m.get_type() for m in got] == ["ATTITUDE", "IMAGE_FEATURES"]
         assert rx.rejections == {"bad_signature": 1, "garbage": 1, "bad_crc": 1}
         assert rx.foreign_heartbeats == 1
+
+
+def test_one_datagram_each_way_with_a_controller_process(tmp_path):
+    """The controller process answers each state datagram (three frames) with one datagram: the
+    setpoint, then IBVS_DIAGNOSTICS, both with the state's stamp."""
+    scenario = load_scenario("paper", duration_s=1.0)
+    udp = UdpTransport("127.0.0.1", 0, listen=True)
+    with Link(udp, LinkConfig(1, 1)) as plant:
+        plant.expect_peer((1, 191))
+        proc = ControllerProcess("udpout:127.0.0.1:%d" % udp.address[1], scenario, "torque", None,
+                                 tmp_path / "controller.log", "controller:make_controller")
+        out = {n: 0.01 for n in ("x", "y", "vx", "vy", "vz", "phi", "theta", "psi", "p", "q", "r")}
+        out.update(z=-55.0, img_u=320.0, img_v=240.0, visible=1.0)
+        try:
+            deadline = time.monotonic() + 30.0
+            while not udp.peer and time.monotonic() < deadline:     # its HEARTBEAT names it
+                plant.poll(0.1)
+            replies = []
+            for k in range(20):
+                plant.send_wire(*codec.state_fields(out, k * 0.002))
+                while True:
+                    data = udp.recv(5.0)
+                    assert data is not None, "no answer"
+                    msgs = plant._ingest(data)
+                    if any(m.get_type() == "THRUST_TORQUE_SETPOINT" for m in msgs):
+                        replies.append(msgs)
+                        break
+            for _ in range(3):
+                plant.send(codec.heartbeat("vehicle", active=False))
+            assert proc.stop(10.0)["controller_exit_code"] == 0
+        finally:
+            proc.stop(0.0)
+    assert plant.rejections == {}
+    for k, msgs in enumerate(replies):
+        assert [m.get_type() for m in msgs] == ["THRUST_TORQUE_SETPOINT", "IBVS_DIAGNOSTICS"]
+        assert msgs[0].time_usec == msgs[1].time_usec == k * 2000
