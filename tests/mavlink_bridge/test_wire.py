@@ -88,7 +88,7 @@ def test_messages_with_text_are_refused():
 
 def test_all_zero_payload_keeps_one_byte_as_pymavlink_does():
     ours, theirs = _endpoint(), _endpoint()
-    w = wire.HEARTBEAT
+    w = wire.BY_ID[mav.MAVLINK_MSG_ID_HEARTBEAT]
     frame = w.pack(ours, (0, 0, 0, 0, 0, 0))
     theirs.send(w.cls(0, 0, 0, 0, 0, 0))
     assert frame == theirs.file.frames[-1] and frame[1] == 1
@@ -170,7 +170,7 @@ def test_a_bad_frame_inside_a_datagram_is_counted_and_spares_the_others():
         stranger = _endpoint(KEY, 1, 99)
         stranger.signing.timestamp = tx.mav.signing.timestamp
         a.send(good[0] + bytes(forged) + b"\x00junk" + bytes(crc)
-               + wire.HEARTBEAT.pack(stranger, (1, 2, 3, 4, 5, 6)) + good[2])
+               + wire.BY_ID[mav.MAVLINK_MSG_ID_HEARTBEAT].pack(stranger, (1, 2, 3, 4, 5, 6)) + good[2])
         got = rx.poll(1.0)
         assert [m.get_type() for m in got] == ["ATTITUDE", "IMAGE_FEATURES"]
         assert rx.rejections == {"bad_signature": 1, "garbage": 1, "bad_crc": 1}
