@@ -100,7 +100,10 @@ class ImageStore:
         self.version = 0
 
     def due(self, t: float) -> bool:
-        """Whether ``maybe_store`` at t would act (cheap: the per-step check)."""
+        """Whether ``maybe_store`` at t would act (cheap: the per-step check); never again once
+        the "first" policy holds its n images."""
+        if self.policy == "first" and len(self.Ws) >= self.n:
+            return False
         return self.t_next is None or t + 1e-9 >= self.t_next
 
     def maybe_store(self, t: float, R, xi, y) -> bool:

@@ -58,7 +58,9 @@ def frozen_config(scenario, estimate="scenario", k1_scale: float = 1.0):
     """The controller configuration of the linear analysis (theta-hat frozen, K1 scaled).
 
     "paper" becomes "paper-noadapt" with theta0 = :func:`estimate_theta`; "paper-noadapt" gets
-    that theta0 too; "robust" gets ``adapt=False`` and that theta0; "ibvs-calibrated" keeps the
+    that theta0 too; "robust" gets ``adapt=False``, ``learn_jacobian=False`` (its image loop's
+    Jacobian frozen at theta-hat's A_t / cz_hat: at the equilibrium the vehicle is at rest, where
+    the RLS makes no update, so this is the loop it linearises to) and that theta0; "ibvs-calibrated" keeps the
     true camera (``estimate`` is ignored).  K1 (and K1_rate) are multiplied by ``k1_scale``;
     for "robust", whose law has no K1 term, its image gain ``k_img`` is scaled instead.
     Raises :class:`StabilityError` for the rate mode.
@@ -75,7 +77,7 @@ def frozen_config(scenario, estimate="scenario", k1_scale: float = 1.0):
     elif cfg.variant == "robust":
         # the robust law has no K1 term: its image gain is k_img (image -> velocity reference)
         kw.update(theta0=estimate_theta(scenario, estimate),
-                  robust=dataclasses.replace(cfg.robust, adapt=False,
+                  robust=dataclasses.replace(cfg.robust, adapt=False, learn_jacobian=False,
                                              k_img=cfg.robust.k_img * k1_scale))
     elif cfg.variant != "ibvs-calibrated":
         raise StabilityError(f"unknown controller variant {cfg.variant!r}")

@@ -127,7 +127,12 @@ def modal_decay(report: StabilityReport, run: dict, t_start: float = 3.0) -> dic
     s = np.log(lam.astype(complex)) / sc.period_s
     i = int(np.argmax(s.real))
     t, dev = run["t"][1:-1], run["dev"][1:-1]
-    eta = dev @ W[i]
+    # the trajectory holds the plant and (u, u'); a variant with more controller states (the
+    # robust reference filter) is projected on those: exact for the slowest mode's decay as long
+    # as the left eigenvector's weight on the unlogged states is small (reported)
+    n = dev.shape[1]
+    unlogged = float(np.linalg.norm(W[i][n:]) / np.linalg.norm(W[i])) if W.shape[1] > n else 0.0
+    eta = dev @ W[i][:n]
     m = t >= t_start
     rate = float(np.polyfit(t[m], np.log(np.abs(eta[m])), 1)[0])
     freq = float(abs(np.polyfit(t[m], np.unwrap(np.angle(eta[m])), 1)[0]))
@@ -142,7 +147,7 @@ def modal_decay(report: StabilityReport, run: dict, t_start: float = 3.0) -> dic
     return dict(predicted_rate_1_s=float(s[i].real), measured_rate_1_s=rate,
                 predicted_frequency_rad_s=float(abs(s[i].imag)), measured_frequency_rad_s=freq,
                 rel_error=abs(rate - s[i].real) / abs(s[i].real),
-                linear_vs_nonlinear_px=diff,
+                linear_vs_nonlinear_px=diff, unlogged_state_weight=unlogged,
                 initial_image_error_px=float(run["image_error_px"][0]), t_start_s=t_start)
 
 
