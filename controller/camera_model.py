@@ -93,6 +93,11 @@ def depth(theta39, R, xi) -> float:
     return float(P[2, 0, 0] + P[2, 1, 1] + P[2, 2, 2] + theta39[38])
 
 
+def _f64(*arrays) -> list[np.ndarray]:
+    """The arguments as C-contiguous float64 arrays (what the compiled functions take)."""
+    return [np.ascontiguousarray(a, dtype=np.float64) for a in arrays]
+
+
 def interaction_matrix(theta39, R, xi, y) -> np.ndarray:
     """Depth-independent interaction matrix A (eq. 6), shape (2, 6), acting on [v_body; w].
 
@@ -101,10 +106,7 @@ def interaction_matrix(theta39, R, xi, y) -> np.ndarray:
     i of ``M sk(p_b)`` is ``M_i x p_b``, computed from the products P (eq. 7 parameters only):
     ``(M_i x p)_c = eps_cab Z_i[a, b]`` with ``Z_i = P[i] - y_i P[2]``.  Compiled (controller.jit).
     """
-    return _interaction_matrix(np.ascontiguousarray(theta39, dtype=np.float64),
-                               np.ascontiguousarray(R, dtype=np.float64),
-                               np.ascontiguousarray(xi, dtype=np.float64),
-                               np.ascontiguousarray(y, dtype=np.float64))
+    return _interaction_matrix(*_f64(theta39, R, xi, y))
 
 
 @njit
@@ -140,10 +142,7 @@ def functional_A(Omega: np.ndarray, R, xi, y) -> np.ndarray:
     ``m . (p x s) = sum_ab m_a p_b T[a, b]`` with ``T = -sk(s)``, and
     ``n_ka p_b = (R^T (Q_ka - n_ka xi))_b``.  Compiled (controller.jit).
     """
-    return _functional_A(np.ascontiguousarray(Omega, dtype=np.float64),
-                         np.ascontiguousarray(R, dtype=np.float64),
-                         np.ascontiguousarray(xi, dtype=np.float64),
-                         np.ascontiguousarray(y, dtype=np.float64))
+    return _functional_A(*_f64(Omega, R, xi, y))
 
 
 @njit

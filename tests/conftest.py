@@ -1,21 +1,28 @@
-"""Shared fixtures. The FMUs (FMI 2.0 and 3.0) are built once per test session, into a cache
-folder of the session (``HELIVS_CACHE_DIR``, inherited by every process the tests start), so the
-suite never depends on, or writes to, the user's cache or the current directory."""
+"""Shared fixtures. The FMUs (FMI 2.0 and 3.0) are built once per test session, and the
+controller's kernels compiled once, into a cache folder of the session (``HELIVS_CACHE_DIR``,
+set here before any test module imports the project, and inherited by every process the tests
+start), so the suite never depends on, or writes to, the user's cache or the current directory."""
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import pytest
 
-import fmu_plant
+_CACHE = Path(tempfile.mkdtemp(prefix="helivs-test-cache-"))
+os.environ["HELIVS_CACHE_DIR"] = str(_CACHE)          # before controller.jit reads it
+os.environ.pop("NUMBA_CACHE_DIR", None)
+
+import fmu_plant  # noqa: E402
 
 
 @pytest.fixture(scope="session", autouse=True)
-def _session_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    cache = tmp_path_factory.mktemp("helivs-cache")
-    os.environ[fmu_plant.build.CACHE_ENV] = str(cache)
-    return cache
+def _session_cache() -> Path:
+    assert os.environ[fmu_plant.build.CACHE_ENV] == str(_CACHE)
+    yield _CACHE
+    shutil.rmtree(_CACHE, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")

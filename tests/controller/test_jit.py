@@ -62,3 +62,17 @@ def test_compiled_and_interpreted_controllers_agree(scenario, variant):
     rel = np.abs(a - b).max(axis=0) / (np.abs(a).max(axis=0) + 1e-300)
     assert rel[:7].max() < 1e-11 and rel[[7, 9, 10]].max() < 1e-11, rel
     assert rel[8] < 1e-7, rel
+
+
+def test_the_machine_code_is_cached_per_digest_of_the_sources(tmp_path):
+    """HELIVS_CACHE_DIR/numba/<digest of controller/*.py> receives the compiled kernels."""
+    from controller.jit import sources_digest
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    env.update(PYTHONPATH=str(REPO), HELIVS_CACHE_DIR=str(tmp_path))
+    code = ("from controller.jit import cache_dir; from controller.backstepping import euler_to_R; "
+            "euler_to_R(0.1, 0.2, 0.3); print(cache_dir())")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert p.returncode == 0, p.stderr
+    where = tmp_path / "numba" / sources_digest()
+    assert p.stdout.strip() == str(where)
+    assert list(where.rglob("*euler_to_R*.nbi")) and list(where.rglob("*euler_to_R*.nbc"))
