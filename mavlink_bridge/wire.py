@@ -38,8 +38,21 @@ _CRC = struct.Struct("<H")
 _SIGNED = mav.MAVLINK_IFLAG_SIGNED
 _sha256 = hashlib.sha256
 _Header = mav.MAVLink_header
-#: CRC-16/MCRF4XX (data, initial value) -> CRC: the fastcrc function pymavlink uses (its dependency)
-mcrf4xx = mav.mcrf4xx
+
+
+def _mcrf4xx_of(x25crc):
+    """CRC-16/MCRF4XX (data, initial value) -> CRC through pymavlink's ``x25crc`` class."""
+    def mcrf4xx(data, crc: int) -> int:
+        c = x25crc()
+        c.crc = crc
+        c.accumulate(data)
+        return c.crc
+    return mcrf4xx
+
+
+#: CRC-16/MCRF4XX (data, initial value) -> CRC: the fastcrc function pymavlink uses where it has
+#: one (pymavlink >= 2.4.41 with fastcrc), else its own ``x25crc`` (the declared lower bound 2.4.40)
+mcrf4xx = getattr(mav, "mcrf4xx", None) or _mcrf4xx_of(mav.x25crc)
 
 
 def _generated(name: str, args: list[str], body: str, constants: dict | None = None):

@@ -211,3 +211,13 @@ def test_one_datagram_each_way_with_a_controller_process(tmp_path):
     for k, msgs in enumerate(replies):
         assert [m.get_type() for m in msgs] == ["THRUST_TORQUE_SETPOINT", "IBVS_DIAGNOSTICS"]
         assert msgs[0].time_usec == msgs[1].time_usec == k * 2000
+
+
+def test_the_crc_fallback_for_a_pymavlink_without_fastcrc_agrees():
+    """pymavlink 2.4.40 (the declared lower bound) has no mcrf4xx: wire then uses its x25crc."""
+    slow = wire._mcrf4xx_of(wire.mav.x25crc)
+    rng = random.Random(7)
+    for n in (0, 1, 9, 255):
+        data = bytes(rng.randrange(256) for _ in range(n))
+        for init in (0xFFFF, 0x0000, 0xBEEF):
+            assert slow(data, init) == wire.mcrf4xx(data, init)
