@@ -310,6 +310,17 @@ class PaperController:
         return Command(u=float(o[O_U]), tau=o[O_TAU_X:O_TAU_Z + 1].copy(),
                        rates_sp=o[O_WD_P:O_WD_R + 1].copy())
 
+    def warm_up(self) -> None:
+        """Step twice on a level, at-rest measurement at the desired pixel, then :meth:`reset`:
+        the compiled kernels' machine code is loaded (or compiled) now, not in the first control
+        period of a real-time link (a controller process answers its first state in time)."""
+        m = Measurement(t=0.0, pos_ned=np.array([0.0, 0.0, self.cfg.targets.z_bar]),
+                        vel_ned=np.zeros(3), euler=np.zeros(3), rates_body=np.zeros(3),
+                        pixel=np.array(self.cfg.targets.y_d, float))
+        self.step(0.0, m)
+        self.step(0.002, m)
+        self.reset()
+
     # ------------------------------------------------------------------ diagnostics
     def trace(self) -> tuple[float, float, float, float]:
         """The per-step logged subset of :meth:`diagnostics`, cheap enough for every step.

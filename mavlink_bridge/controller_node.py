@@ -7,7 +7,10 @@ heard, MAV_CMD_SET_MESSAGE_INTERVAL (COMMAND_LONG, re-sent each second until ack
 works against an autopilot that streams those messages.
 
 Clock: the message stamps. When an ATTITUDE, a LOCAL_POSITION_NED and an IMAGE_FEATURES have all
-arrived since the last step (a complete state), the controller steps at t =
+arrived since the last step, stamped less than ``state_window_s`` apart (a complete state: the
+plant node stamps the three alike, default 1 ms; a vehicle streams its autopilot's state with a
+latency and its camera's features on the camera's clock: through ArduPilot SITL the features are
+35-40 ms newer, so ``helivs sitl`` sets 0.1 s), the controller steps at t =
 IMAGE_FEATURES.time_usec / 1e6 and sends the setpoint and IBVS_DIAGNOSTICS in one chunk (one
 datagram), both echoing that stamp. A state whose stamp is not newer than the last step's (the plant repeating t = 0 at start) gets the last
 setpoint again and does not step the controller, so runs are reproducible. Everything already
@@ -68,6 +71,7 @@ EXIT_DONE, EXIT_SILENT, EXIT_BAD_COMMAND = 0, 3, 4
 _BATCH_BUDGET_S = 0.005  # longest the controller reads what is waiting before it steps, s
 _STATE = {mav.MAVLINK_MSG_ID_ATTITUDE: "att", mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "pos",
           mav.MAVLINK_MSG_ID_IMAGE_FEATURES: "feat"}
+_FEATURES = mav.MAVLINK_MSG_ID_IMAGE_FEATURES
 
 
 @dataclass
@@ -104,6 +108,8 @@ class ControllerNodeConfig:
     max_gap_s: float | None = None
     stats_path: Path | None = None
     stats_interval_s: float = 0.5
+    #: largest stamp difference within one complete state, s (module docstring)
+    state_window_s: float = 0.001
     #: plausible ranges of the state fields used
     state_limits: codec.StateLimits = field(default_factory=codec.StateLimits)
     #: largest stamp of the first state, s
@@ -126,7 +132,11 @@ class ControllerNode:
 
     def __init__(self, link, controller, cfg: ControllerNodeConfig):
         self.link, self.ctrl, self.cfg = link, controller, cfg
-        link.expect_peer(cfg.target)
+        #: the vehicle's camera component: its IMAGE_FEATURES are accepted (nothing else from it);
+        #: a SITL or real vehicle sends them from there, the plant node from the autopilot's ids
+        self.camera = (cfg.target[0], mav.MAV_COMP_ID_CAMERA)
+        self._group_us = round(cfg.state_window_s * 1e6)
+        link.expect_peer(cfg.target, self.camera)
         self.fresh: dict[str, object] = {}
         self._fresh_t = -1                   # time [us] of the state being collected in ``fresh``
         self._stepped_wall = 0.0             # monotonic clock when the last state was stepped on
@@ -173,8 +183,9 @@ class ControllerNode:
             batch = self.link.drain(min(next_hb - now, 0.05), budget_s=_BATCH_BUDGET_S)
             contact = False
             for m in batch:
-                if (m.get_srcSystem(), m.get_srcComponent()) != self.cfg.target:
-                    self.link.reject("wrong_source")      # (the link filters these already)
+                src = (m.get_srcSystem(), m.get_srcComponent())
+                if src != self.cfg.target and not (src == self.camera and m.get_msgId() == _FEATURES):
+                    self.link.reject("wrong_source")      # (the link filters strangers already)
                     continue
                 if heard is None:
                     self.pending_intervals = {mid: 0 for mid in _STATE}
@@ -198,7 +209,7 @@ class ControllerNode:
                 self.link.reject(bad)
                 return None
             t_us = codec.state_time_usec(m)
-            if self.fresh and abs(t_us - self._fresh_t) >= 1000:   # part of another state
+            if self.fresh and abs(t_us - self._fresh_t) >= self._group_us:   # part of another state
                 self.fresh = {}
             if not self.fresh:
                 self._fresh_t = t_us

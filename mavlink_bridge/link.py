@@ -223,7 +223,7 @@ class Link:
         #: ground-station messages from other ids than the peer's, by name (never acted upon)
         self.gcs_messages: collections.Counter[str] = collections.Counter()
         #: (system, component) whose frames are accepted; None = any (set by the nodes)
-        self.peer_ids: tuple[int, int] | None = None
+        self.peer_ids: frozenset[tuple[int, int]] | None = None
         self._streams: dict[tuple[int, int, int], int] = {}   # signing stream -> last timestamp
         #: stream transports: per source (a TCP connection; None for a pty or a serial port) the
         #: start of a frame still arriving
@@ -249,9 +249,10 @@ class Link:
         """Count a message the node refused (never acted upon)."""
         self.rejections[reason] += 1
 
-    def expect_peer(self, ids: tuple[int, int] | None) -> None:
-        """Accept frames from (system, component) ``ids`` only (None: from anyone)."""
-        self.peer_ids = None if ids is None else (int(ids[0]), int(ids[1]))
+    def expect_peer(self, ids: tuple[int, int] | None, *more: tuple[int, int]) -> None:
+        """Accept frames from (system, component) ``ids`` (and ``more``: a vehicle's other
+        components, e.g. its camera) only (None: from anyone)."""
+        self.peer_ids = None if ids is None else frozenset((int(a), int(b)) for a, b in (ids, *more))
 
     def send(self, *msgs) -> None:
         """Encode ``msgs`` (pymavlink objects) and send them as one chunk."""
@@ -382,7 +383,7 @@ class Link:
             why = self._verify(frame, src, comp)
             if why is not None:
                 return why
-        if self.peer_ids is not None and (src, comp) != self.peer_ids:
+        if self.peer_ids is not None and (src, comp) not in self.peer_ids:
             if mid == _HEARTBEAT:
                 return "foreign_heartbeat"
             return "gcs" if mid in GCS_MESSAGES else "wrong_source"

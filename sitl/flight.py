@@ -20,6 +20,10 @@ from pymavlink.dialects.v20 import ardupilotmega as apm
 from controller.types import Command
 from mavlink_bridge.cosim import ControllerProcess
 from run_core.direct import ViewWatch, divergence_reason
+
+#: ``helivs controller --state-window``: through ArduPilot SITL the camera's features are stamped
+#: 35-40 ms after the autopilot's latest ATTITUDE / LOCAL_POSITION_NED (measured from the tlog)
+STATE_WINDOW_S = 0.1
 from run_core.results import RunRecorder
 from sitl.heli_servos import VehicleParams
 
@@ -220,7 +224,9 @@ class SitlRun:
     def start_controller(self) -> None:
         sc = dataclasses.replace(self.scenario, period_s=self.camera_period)
         url = "udpout:127.0.0.1:%d" % self.router.ctl.address[1]
-        self.controller = ControllerProcess(url, sc, "rate", None, self.out / "controller.log", self.factory)
+        # the camera's features come on the camera's clock, the autopilot's state with its latency
+        self.controller = ControllerProcess(url, sc, "rate", None, self.out / "controller.log", self.factory,
+                                            ("--state-window", "%g" % STATE_WINDOW_S))
 
     def fly(self) -> dict:
         """Engage and record ``duration_s`` of vehicle time; returns the summary."""

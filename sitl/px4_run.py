@@ -165,6 +165,10 @@ class Px4Run(SitlRun):
 
     def start_controller(self) -> None:
         super().start_controller()
-        self.wait_for(lambda: self.router.counts["setpoints"] > 20, 10.0, "no setpoints from the controller")
+        # the controller process needs 1-2 s of wall clock to start (imports, its compiled kernels
+        # from the cache): unpaced, tens of s of vehicle time, which the vehicle spends hovering
+        # (and its first steps load each compiled function once): the stream may take seconds
+        self.wait_for(lambda: self.router.counts["setpoints"] > 20, 3600.0,
+                      "no setpoints from the controller", wall_timeout_s=60.0)
         self.command_ack(apm.MAV_CMD_DO_SET_MODE, (apm.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_OFFBOARD_MAIN_MODE),
                          "switch to OFFBOARD")

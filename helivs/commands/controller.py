@@ -50,6 +50,10 @@ def add_parser(sub) -> None:
     p.add_argument("--max-gap", type=float, metavar="S",
                    help="after a gap of more than S s between states (an outage), advance the "
                         "controller's clock by S only (default: off)")
+    p.add_argument("--state-window", type=float, default=0.001, metavar="S",
+                   help="ATTITUDE, LOCAL_POSITION_NED and IMAGE_FEATURES stamped less than S s apart "
+                        "make one state (the plant node stamps them alike; a vehicle's camera and "
+                        "autopilot do not: 0.1 through SITL) (default: %(default)s)")
     p.add_argument("--factory", default="controller:make_controller", metavar="MODULE:FUNC",
                    help="the controller library: FUNC(ControllerConfig) -> object with step(t, meas) "
                         "and diagnostics() (default: %(default)s)")
@@ -68,11 +72,13 @@ def _run(args: argparse.Namespace) -> int:
         scenario = load_scenario(args.scenario)
         ctrl_cfg, period_s = scenario.controller_cfg, scenario.period_s
     ctrl = load_factory(args.factory)(dataclasses.replace(ctrl_cfg, mode=args.mode))
+    if hasattr(ctrl, "warm_up"):
+        ctrl.warm_up()              # load the compiled kernels before the first state arrives
     cfg = ControllerNodeConfig(mode=args.mode, target=args.target,
                                period_s=period_s, silence_timeout_s=args.silence_timeout,
                                startup_timeout_s=args.startup_timeout, diagnostics=not args.no_diagnostics,
                                max_gap_s=args.max_gap, stats_path=Path(args.stats) if args.stats else None,
-                               stats_interval_s=args.stats_interval)
+                               stats_interval_s=args.stats_interval, state_window_s=args.state_window)
     with open_link(args, Path(args.tlog) if args.tlog else None) as link:
         node = ControllerNode(link, ctrl, cfg)
         status = node.run()

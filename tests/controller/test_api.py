@@ -147,3 +147,22 @@ def test_unknown_options_rejected():
         make_controller(dataclasses.replace(cfg_for("paper"), variant="nope"))
     with pytest.raises(ValueError):
         make_controller(cfg_for("paper", estimator=EstimatorOptions(lambda_mode="x")))
+
+
+def test_warm_up_leaves_the_controller_as_new():
+    """warm_up() runs the kernels and resets: the same commands as a controller never warmed."""
+    from run_core.direct import measurement_from_outputs
+    from run_core.scenario import load_scenario
+    from fmu_plant import Plant, ensure_fmu
+    for name in ("paper", "robust"):
+        sc = load_scenario(name)
+        a, b = make_controller(sc.controller_cfg), make_controller(sc.controller_cfg)
+        b.warm_up()
+        with Plant(ensure_fmu(), sc.plant_params) as p:
+            for k in range(600):
+                m = measurement_from_outputs(p.outputs(), k * 0.002)
+                ca, cb = a.step(k * 0.002, m), b.step(k * 0.002, m)
+                assert ca.u == cb.u and (ca.tau == cb.tau).all()
+                assert np.array_equal(a.trace(), b.trace(), equal_nan=True)
+                p.set_inputs(ca.u, *ca.tau)
+                p.do_step(0.002)

@@ -221,3 +221,41 @@ def test_the_crc_fallback_for_a_pymavlink_without_fastcrc_agrees():
         data = bytes(rng.randrange(256) for _ in range(n))
         for init in (0xFFFF, 0x0000, 0xBEEF):
             assert slow(data, init) == wire.mcrf4xx(data, init)
+
+
+def test_the_controller_takes_the_cameras_features_and_nothing_else_from_the_camera(tmp_path):
+    """A vehicle (SITL, real) sends IMAGE_FEATURES from its camera component (1, 100), on the
+    camera's clock (here 37 ms newer, as through ArduPilot SITL), and the state from its autopilot
+    (1, 1): with ``--state-window 0.1`` (what helivs sitl sets) the controller steps on every one;
+    anything else from the camera component is refused as wrong_source."""
+    scenario = load_scenario("paper", duration_s=1.0)
+    udp = UdpTransport("127.0.0.1", 0, listen=True)
+    mav = wire.mav
+    cam = mav.MAVLink(None, 1, mav.MAV_COMP_ID_CAMERA)
+    with Link(udp, LinkConfig(1, 1)) as ap:
+        ap.expect_peer((1, 191))
+        proc = ControllerProcess("udpout:127.0.0.1:%d" % udp.address[1], scenario, "rate", None,
+                                 tmp_path / "controller.log", "controller:make_controller",
+                                 ("--state-window", "0.1"))
+        out = {n: 0.01 for n in ("x", "y", "vx", "vy", "vz", "phi", "theta", "psi", "p", "q", "r")}
+        out.update(z=-55.0, img_u=320.0, img_v=240.0, visible=1.0)
+        try:
+            deadline = time.monotonic() + 60.0
+            while not udp.peer and time.monotonic() < deadline:
+                ap.poll(0.1)
+            answers = 0
+            for k in range(10):
+                att, pos, _ = codec.state_messages(out, k * 0.02)
+                feat = codec.state_messages(out, k * 0.02 + 0.037)[2]
+                ap.send(att, pos)
+                udp.send(feat.pack(cam))                              # the camera's frame
+                udp.send(mav.MAVLink_attitude_message(0, 9, 9, 9, 9, 9, 9).pack(cam))   # refused
+                t_end = time.monotonic() + 30.0
+                while time.monotonic() < t_end:
+                    msgs = ap.poll(1.0)
+                    if any(m.get_type() == "SET_ATTITUDE_TARGET" for m in msgs):
+                        answers += 1
+                        break
+            assert answers == 10
+        finally:
+            proc.stop(5.0)
