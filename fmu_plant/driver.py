@@ -368,17 +368,7 @@ class Plant:
 
     def outputs(self) -> dict[str, float]:
         """All outputs of OUTPUT_NAMES by name (``visible`` as 0.0 / 1.0)."""
-        del self._log[:]
-        status = self._raw_get_real(self._comp, self._out_vr, self._n_out, self._out_buf)
-        if status:
-            self._check(self._api["GetReal"], status)
-        status = self._raw_get_bool(self._comp, self._bout_vr, self._n_bout, self._bout_buf)
-        if status:
-            self._check(self._api["GetBoolean"], status)
-        y = dict(zip(self._real_out_names, self._out_buf[:]))  # slicing: one C-level copy
-        for n, b in zip(self._bool_out_names, self._bout_buf[:]):
-            y[n] = 1.0 if b else 0.0
-        return y
+        return dict(zip(self.output_vector_names, self.output_vector().tolist()))
 
     def output_vector(self) -> np.ndarray:
         """All outputs in ``output_vector_names`` order (the Real outputs of OUTPUT_NAMES, then
