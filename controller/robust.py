@@ -96,7 +96,7 @@ def integrate_reference(dt, f, rs, rprm, lost):
     if rprm[Q_TI] > 0.0 and rs[R_E_INTEGRATES] != 0.0 and near:
         rs[R_IE_U] += dt * rs[R_E_U]
         rs[R_IE_V] += dt * rs[R_E_V]
-    if rprm[Q_TRACK_S] > 0.0 and rprm[Q_TRACKS] != 0.0 and near and not lost:
+    if rprm[Q_TRACKS] != 0.0 and near and not lost:          # TRACKS: derotate and track_s > 0
         a = min(1.0, dt / rprm[Q_TRACK_S])
         rs[R_REF_PHI] += a * (rs[R_TILT_PHI] - rs[R_REF_PHI])
         rs[R_REF_THETA] += a * (rs[R_TILT_THETA] - rs[R_REF_THETA])

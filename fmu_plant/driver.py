@@ -241,7 +241,6 @@ class Plant:
         self._real_out_names = tuple(real_out)
         self._bool_out_names = tuple(bool_out)
         self._out_vr = (c_uint * len(real_out))(*(self.vr[n] for n in real_out))
-        self._out_buf = (c_double * len(real_out))()
         self._n_out = c_size_t(len(real_out))
         self._bout_vr = (c_uint * len(bool_out))(*(self.vr[n] for n in bool_out))
         self._bout_buf = (bool_t * len(bool_out))()
@@ -388,10 +387,7 @@ class Plant:
 
     def outputs_array(self) -> np.ndarray:
         """The Real outputs (OUTPUT_NAMES without ``visible``, same order) as a new array."""
-        status = self._raw_get_real(self._comp, self._out_vr, self._n_out, self._out_buf)
-        if status:
-            self._check(self._api["GetReal"], status)
-        return np.frombuffer(self._out_buf, dtype=np.float64).copy()
+        return self.output_vector()[:self._n_real].copy()
 
     def _select(self, name: str):
         """Look ``name`` up and load its value reference into the one-element buffer."""

@@ -72,11 +72,12 @@ STATE_NAMES = MEASUREMENT_LAYOUT[:12]
 def divergence_reason(outputs: dict) -> str | None:
     """Return why the plant state (outputs by name) counts as diverged, or None when it is fine.
     (The feature out of view is not a divergence by itself: see ViewWatch.)"""
-    return packed_divergence_reason([outputs[n] for n in MEASUREMENT_LAYOUT])
+    return packed_divergence_reason([outputs[n] for n in STATE_NAMES])
 
 
 def packed_divergence_reason(z) -> str | None:
-    """``divergence_reason`` of a packed measurement z (15,) (controller.types.MEASUREMENT_LAYOUT)."""
+    """``divergence_reason`` of a packed measurement z (controller.types.MEASUREMENT_LAYOUT; its
+    first 12 entries, the plant state, are the ones checked)."""
     if not math.isfinite(sum(z[:12])):              # one sum: finite iff every entry is (no overflow here)
         for name, v in zip(STATE_NAMES, z):
             if not math.isfinite(v):

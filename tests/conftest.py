@@ -29,20 +29,13 @@ def _session_cache() -> Path:
 def _compile_controller() -> None:
     """Compile the controller's kernels into the session cache once, first (about 30 s cold), so
     that no test's controller process spends its first step compiling, whatever the test order."""
-    import numpy as np
-
     from controller import ControllerConfig, make_controller
     from controller import scenario_camera as sc
-    from controller.types import Measurement
     from run_core.scenario import camera_from_params
 
     cam = camera_from_params()
-    m = Measurement(0.0, np.array([13.0, -55.0, -55.0]), np.zeros(3), np.zeros(3), np.zeros(3),
-                    np.array([500.0, 300.0]))
     for variant in ("paper", "robust"):
-        ctrl = make_controller(ControllerConfig(variant=variant, theta0=sc.initial_theta(cam)))
-        ctrl.step(0.0, m)
-        ctrl.step(0.002, m)
+        make_controller(ControllerConfig(variant=variant, theta0=sc.initial_theta(cam))).warm_up()
 
 
 @pytest.fixture(scope="session")
