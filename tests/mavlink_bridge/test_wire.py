@@ -250,12 +250,14 @@ def test_the_controller_takes_the_cameras_features_and_nothing_else_from_the_cam
                 ap.send(att, pos)
                 udp.send(feat.pack(cam))                              # the camera's frame
                 udp.send(mav.MAVLink_attitude_message(0, 9, 9, 9, 9, 9, 9).pack(cam))   # refused
-                t_end = time.monotonic() + 30.0
+                t_end = time.monotonic() + (30.0 if k == 0 else 5.0)
                 while time.monotonic() < t_end:
-                    msgs = ap.poll(1.0)
+                    msgs = ap.poll(0.5)
                     if any(m.get_type() == "SET_ATTITUDE_TARGET" for m in msgs):
                         answers += 1
                         break
+                else:
+                    break                                         # no answer: fail below
             assert answers == 10
         finally:
             proc.stop(5.0)
