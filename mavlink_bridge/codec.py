@@ -232,6 +232,20 @@ def measurement(att, pos, feat) -> Measurement:
     )
 
 
+def pack_state(att, pos, feat, z: np.ndarray) -> float:
+    """:func:`measurement` written into the packed measurement ``z`` (15,) in
+    controller.types.MEASUREMENT_LAYOUT order instead (pixel NaN and visible 0.0 when the visible
+    bit is clear): the controller node's fast path, no Measurement object. Returns its time, s."""
+    z[0], z[1], z[2], z[3], z[4], z[5] = pos.x, pos.y, pos.z, pos.vx, pos.vy, pos.vz
+    z[6], z[7], z[8] = att.roll, att.pitch, att.yaw
+    z[9], z[10], z[11] = att.rollspeed, att.pitchspeed, att.yawspeed
+    if feat.count >= 1 and (feat.visible & 1):
+        z[12], z[13], z[14] = feat.u[0], feat.v[0], 1.0
+    else:
+        z[12], z[13], z[14] = math.nan, math.nan, 0.0
+    return feat.time_usec / 1e6
+
+
 def setpoint_fields(cmd: Command, stamp: int, mode: str, limits: SetpointLimits,
                     target: tuple[int, int]) -> tuple:
     """Controller Command -> (MessageWire, values) of the setpoint answering the state stamped

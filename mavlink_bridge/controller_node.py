@@ -52,7 +52,6 @@ Exit status: 0 when the vehicle announces the end of the run (HEARTBEAT with MAV
 """
 from __future__ import annotations
 
-import dataclasses
 import importlib
 import logging
 import math
@@ -61,6 +60,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
+from controller.types import MEASUREMENT_LAYOUT, Measurement
 from mavlink_bridge import codec
 from run_core.jsonio import write_json
 from run_core.stats import BoundedLog, Samples
@@ -118,6 +120,9 @@ class ControllerNodeConfig:
     stamp_window_s: float = 1.0
     #: fastest plausible simulation speed, simulation s per wall s
     max_speed: float = 100.0
+    #: busy-wait this long for the next state before blocking, s (UDP links; lockstep: ``helivs
+    #: run`` sets 300 us; :attr:`mavlink_bridge.transport.UdpTransport.spin_s`); 0 = block at once
+    spin_s: float = 0.0
 
 
 class ControllerNode:
@@ -137,6 +142,8 @@ class ControllerNode:
         self.camera = (cfg.target[0], mav.MAV_COMP_ID_CAMERA)
         self._group_us = round(cfg.state_window_s * 1e6)
         link.expect_peer(cfg.target, self.camera)
+        if hasattr(link.transport, "spin_s"):
+            link.transport.spin_s = cfg.spin_s
         self.fresh: dict[str, object] = {}
         self._fresh_t = -1                   # time [us] of the state being collected in ``fresh``
         self._stepped_wall = 0.0             # monotonic clock when the last state was stepped on
@@ -145,6 +152,9 @@ class ControllerNode:
         self.last_stamp = -1
         self.last_reply: tuple = ()         # the (MessageWire, values) parts answering last_stamp
         self._trace = getattr(controller, "trace", None)    # the cheap per-step diagnostics, if offered
+        #: the controller's packed-measurement step, if offered (else step(t, Measurement))
+        self._step_packed = getattr(controller, "step_packed", None)
+        self._z = np.empty(len(MEASUREMENT_LAYOUT))         # the state being stepped on, packed
         self.steps = 0
         self.pending_intervals: dict[int, int] = {}      # message id -> requests sent
         self.message = ""
@@ -251,27 +261,28 @@ class ControllerNode:
             return None
         self._stepped_wall = now
         t0, c0 = time.perf_counter(), time.thread_time()
-        meas = codec.measurement(att, pos, feat)
-        self._watch(meas)
-        t_ctrl = meas.t
+        z = self._z
+        t = codec.pack_state(att, pos, feat, z)
+        self._watch(t, bool(z[14] > 0.5))
         if self.cfg.max_gap_s is not None and self.last_stamp >= 0:
             gap = (stamp - self.last_stamp) / 1e6
             if gap > self.cfg.max_gap_s:
                 self.clock_offset += gap - self.cfg.max_gap_s
-                self._event(meas.t, "gap_clamped", gap_s=round(gap, 6),
+                self._event(t, "gap_clamped", gap_s=round(gap, 6),
                             detail=f"{gap:.3f} s without a state; integrating {self.cfg.max_gap_s:g} s")
-        if self.clock_offset:
-            t_ctrl = meas.t - self.clock_offset
-            meas = dataclasses.replace(meas, t=t_ctrl)
+        t_ctrl = t - self.clock_offset if self.clock_offset else t
         t1 = time.perf_counter()
-        cmd = self.ctrl.step(t_ctrl, meas)
+        if self._step_packed is not None:
+            cmd = self._step_packed(t_ctrl, z)
+        else:
+            cmd = self.ctrl.step(t_ctrl, measurement_of(t_ctrl, z))
         diag = None
         if self.cfg.diagnostics:
             diag = self._trace() if self._trace is not None else self.ctrl.diagnostics()
         t2 = time.perf_counter()
         if not all(map(math.isfinite, (cmd.u, *cmd.tau, *cmd.rates_sp))):
             return self._exit(EXIT_BAD_COMMAND, f"controller produced a non-finite command at t = "
-                                                f"{meas.t:.3f} s; nothing sent")
+                                                f"{t:.3f} s; nothing sent")
         reply = (codec.setpoint_fields(cmd, stamp, self.cfg.mode, self.cfg.limits, self.cfg.target),)
         if diag is not None:
             reply += (codec.diagnostics_fields(diag, stamp),)
@@ -283,12 +294,11 @@ class ControllerNode:
         self.steps += 1
         return None
 
-    def _watch(self, meas) -> None:
-        """Log the feature leaving / re-entering the view (pixel None = not visible)."""
-        visible = meas.pixel is not None
+    def _watch(self, t: float, visible: bool) -> None:
+        """Log the feature leaving / re-entering the view at the state's time ``t`` [s]."""
         if visible != self.feature_visible:
             if self.feature_visible is not None or not visible:
-                self._event(meas.t, "feature_regained" if visible else "feature_lost",
+                self._event(t, "feature_regained" if visible else "feature_lost",
                             detail="image term back on" if visible else
                             "feature not visible: pixel None to the controller (hold, do not chase)")
             self.feature_visible = visible
@@ -349,6 +359,13 @@ class ControllerNode:
         if self.cfg.stats_path is not None:
             self.write_stats()
         return status
+
+
+def measurement_of(t: float, z: np.ndarray) -> Measurement:
+    """The Measurement of time ``t`` [s] a packed state ``z`` (MEASUREMENT_LAYOUT) holds, for a
+    controller without ``step_packed``."""
+    return Measurement(t=t, pos_ned=z[0:3].copy(), vel_ned=z[3:6].copy(), euler=z[6:9].copy(),
+                       rates_body=z[9:12].copy(), pixel=z[12:14].copy() if z[14] > 0.5 else None)
 
 
 def load_factory(spec: str):

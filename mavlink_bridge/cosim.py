@@ -224,8 +224,10 @@ def run_cosim(scenario, out_dir: str | Path, transport: str = "udp", mode: str =
             if transport == "memory":
                 peer = ControllerThread(theirs, scenario, controller_mode, signing_key, controller_factory)
             else:
+                spin = ("--spin", repr(cfg.lockstep_spin_s)) if mode == "lockstep" else ()
                 peer = ControllerProcess(url, scenario, controller_mode, signing_key, out / "controller.log",
-                                          controller_factory, ("--stats", str(stats_path), "--stats-interval", "0"))
+                                          controller_factory, ("--stats", str(stats_path), "--stats-interval", "0",
+                                                               *spin))
             node = PlantNode(link, cfg)
             node.observer = observer
             node.peer_alive = peer.alive

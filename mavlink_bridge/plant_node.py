@@ -126,6 +126,9 @@ class PlantNodeConfig:
     adaptive_max_s: float = 0.5
     #: real time, default timeout: half-life of a measured disturbance, s of simulation time
     adaptive_half_life_s: float = 10.0
+    #: lockstep over UDP: busy-wait this long for the setpoint before blocking, s
+    #: (:attr:`mavlink_bridge.transport.UdpTransport.spin_s`); real time never spins
+    lockstep_spin_s: float = 300e-6
 
     @property
     def adaptive(self) -> bool:
@@ -394,6 +397,8 @@ class PlantNode:
                                  f"(over MAVLink use `helivs hil --impair` for link delay)")
         cfg, h = self.cfg, scenario.period_s
         self.h = h
+        if cfg.mode == "lockstep" and hasattr(self.link.transport, "spin_s"):
+            self.link.transport.spin_s = cfg.lockstep_spin_s
         self.view = ViewWatch(scenario.max_out_of_view_s, h)
         self._decay = 0.5 ** (h / cfg.adaptive_half_life_s) if cfg.adaptive_half_life_s > 0 else 0.0
         self.pacer = RealtimePacer(h, cfg.speed, cfg.slip_after_s, self.service)

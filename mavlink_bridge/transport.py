@@ -23,6 +23,15 @@ has its peer from the URL and drops datagrams from any other address, counted as
 ``wrong_address`` through ``on_reject`` (the link sets it). ``recv(0)`` costs one non-blocking
 ``recvfrom`` (no ``select``), so a link can drain a flood cheaply; ``recv(timeout)`` one ``poll``
 on a prebuilt poll object, then that ``recvfrom``.
+
+Busy wait (UDP, :attr:`UdpTransport.spin_s`, default 0 = off): ``recv(timeout)`` first retries the
+non-blocking ``recvfrom`` for up to ``spin_s`` of wall clock, and only then blocks in ``poll``. A
+datagram that arrives within the spin is read without the scheduler waking the process (on this
+project's 2-core machine that halves a raw two-process ping-pong, 24 -> 12 us). Lockstep runs turn
+it on (``helivs run``: 300 us on both ends), where each end waits about one step of the other;
+real-time links leave it off: the spin would burn CPU every control period. A spin that comes
+back empty (the peer was slower: on a busy machine it may be waiting for the CPU this spin holds)
+makes the next :data:`SPIN_BACKOFF` waits block at once.
 """
 from __future__ import annotations
 
@@ -32,6 +41,10 @@ import select
 import socket
 import time
 from typing import Protocol
+
+
+#: waits that block without spinning after a spin came back empty (module docstring)
+SPIN_BACKOFF = 100
 
 
 class TransportError(ValueError):
@@ -116,6 +129,9 @@ class UdpTransport(_Closing):
         self.peer_changes = 0
         #: datagrams read (from any address)
         self.datagrams_received = 0
+        #: longest busy wait of ``recv(timeout)`` before it blocks, s (module docstring); 0 = none
+        self.spin_s = 0.0
+        self._spin_skip = 0        # waits left that block at once (after a spin that came empty)
 
     @property
     def address(self) -> tuple[str, int]:
@@ -137,12 +153,25 @@ class UdpTransport(_Closing):
         udpout: a datagram from another address than the peer is dropped and counted
         (``wrong_address``); ``b""`` is returned (something was read, nothing to parse).
         """
-        if timeout > 0 and not self._poller.poll(timeout * 1e3):
-            return None
-        try:
-            data, addr = self.sock.recvfrom(self.max_datagram, socket.MSG_DONTWAIT)
-        except OSError:            # nothing waiting (BlockingIOError), or an ICMP error
-            return None
+        got = None
+        if self.spin_s > 0 and timeout > 0:
+            if self._spin_skip:
+                self._spin_skip -= 1
+            else:
+                got = self._spin(min(self.spin_s, timeout))
+                timeout -= min(self.spin_s, timeout)     # what is left of it for the blocking wait
+                if got is None:
+                    self._spin_skip = SPIN_BACKOFF
+                    if timeout <= 0:
+                        return None
+        if got is None:
+            if timeout > 0 and not self._poller.poll(timeout * 1e3):
+                return None
+            try:
+                got = self.sock.recvfrom(self.max_datagram, socket.MSG_DONTWAIT)
+            except OSError:            # nothing waiting (BlockingIOError), or an ICMP error
+                return None
+        data, addr = got
         self.datagrams_received += 1
         if not self.listen and addr != self.peer:
             if self.on_reject is not None:
@@ -150,6 +179,20 @@ class UdpTransport(_Closing):
             return b""
         self.source = addr
         return data
+
+    def _spin(self, duration: float):
+        """Non-blocking ``recvfrom`` retried for up to ``duration`` s: (data, address) or None
+        (nothing came; the caller then blocks in ``poll`` for the rest of its timeout)."""
+        end = time.perf_counter() + duration
+        recvfrom, size, flags = self.sock.recvfrom, self.max_datagram, socket.MSG_DONTWAIT
+        while True:
+            try:
+                return recvfrom(size, flags)
+            except BlockingIOError:
+                if time.perf_counter() >= end:
+                    return None
+            except OSError:        # an ICMP error: let the blocking path see the next datagram
+                return None
 
     def confirm_source(self, addr: tuple[str, int] | None = None) -> None:
         """The datagram last returned (or from ``addr``) came from our peer: answer it from now on."""

@@ -54,6 +54,9 @@ def add_parser(sub) -> None:
                    help="ATTITUDE, LOCAL_POSITION_NED and IMAGE_FEATURES stamped less than S s apart "
                         "make one state (the plant node stamps them alike; a vehicle's camera and "
                         "autopilot do not: 0.1 through SITL) (default: %(default)s)")
+    p.add_argument("--spin", type=float, default=0.0, metavar="S",
+                   help="busy-wait up to S s for the next state before blocking (UDP; lockstep "
+                        "runs: `helivs run` sets 0.0003; costs CPU, so 0 for real time) (default: %(default)s)")
     p.add_argument("--factory", default="controller:make_controller", metavar="MODULE:FUNC",
                    help="the controller library: FUNC(ControllerConfig) -> object with step(t, meas) "
                         "and diagnostics() (default: %(default)s)")
@@ -78,7 +81,8 @@ def _run(args: argparse.Namespace) -> int:
                                period_s=period_s, silence_timeout_s=args.silence_timeout,
                                startup_timeout_s=args.startup_timeout, diagnostics=not args.no_diagnostics,
                                max_gap_s=args.max_gap, stats_path=Path(args.stats) if args.stats else None,
-                               stats_interval_s=args.stats_interval, state_window_s=args.state_window)
+                               stats_interval_s=args.stats_interval, state_window_s=args.state_window,
+                               spin_s=args.spin)
     with open_link(args, Path(args.tlog) if args.tlog else None) as link:
         node = ControllerNode(link, ctrl, cfg)
         status = node.run()

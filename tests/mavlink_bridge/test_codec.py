@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller.types import Command
+from controller.types import MEASUREMENT_LAYOUT, Command, pack_measurement
+from mavlink_bridge.controller_node import measurement_of
 from mavlink_bridge import codec, dialect
 from mavlink_bridge.link import Link, LinkConfig
 from mavlink_bridge.transport import MemoryTransport
@@ -53,6 +54,24 @@ def test_invisible_feature_gives_no_pixel(pair):
     plant, ctrl = pair
     plant.send(*codec.state_messages({**OUTPUTS, "visible": 0.0}, 1.0))
     assert codec.measurement(*ctrl.poll(1.0)).pixel is None
+
+
+@pytest.mark.parametrize("visible", [1.0, 0.0])
+def test_pack_state_is_the_packed_measurement(pair, visible):
+    """The controller node's fast path (pack_state) holds what measurement + pack_measurement
+    give, NaN pixel and all, and the node's fallback (measurement_of) gives the Measurement back."""
+    plant, ctrl = pair
+    plant.send(*codec.state_messages({**OUTPUTS, "visible": visible}, 7.5))
+    msgs = ctrl.poll(1.0)
+    z = np.full(len(MEASUREMENT_LAYOUT), 123.0)
+    assert codec.pack_state(*msgs, z) == 7.5
+    m = codec.measurement(*msgs)
+    ref = pack_measurement(m, np.empty(len(MEASUREMENT_LAYOUT)))
+    np.testing.assert_array_equal(z, ref)
+    back = measurement_of(7.5, z)
+    assert (back.pixel is None) == (m.pixel is None)
+    for name in ("pos_ned", "vel_ned", "euler", "rates_body") + (("pixel",) if visible else ()):
+        np.testing.assert_array_equal(getattr(back, name), getattr(m, name))
 
 
 @pytest.mark.parametrize("mode", ["torque", "rate"])

@@ -8,9 +8,9 @@ import tty
 
 import pytest
 
-from mavlink_bridge import codec
+from mavlink_bridge import codec, transport
 from mavlink_bridge.link import Link, LinkConfig, load_key
-from mavlink_bridge.transport import FdTransport, MemoryTransport, SerialTransport
+from mavlink_bridge.transport import FdTransport, MemoryTransport, SerialTransport, UdpTransport
 
 mav = codec.mav
 KEY = bytes(range(32))
@@ -135,3 +135,33 @@ def test_signing_key_from_file_and_env(tmp_path, monkeypatch):
     (tmp_path / "short").write_bytes(b"x" * 31)
     with pytest.raises(ValueError):
         load_key(tmp_path / "short")
+
+
+@pytest.mark.parametrize("backoff", [0, transport.SPIN_BACKOFF])
+def test_udp_spin_reads_what_comes_during_and_after_it_and_keeps_the_timeout(monkeypatch, backoff):
+    """UdpTransport.spin_s: a datagram waiting or arriving within the spin is read; one arriving
+    after it by the blocking poll; with nothing sent, recv still returns None after ``timeout``
+    (spinning on every wait, and with the back-off after an empty spin)."""
+    import threading
+
+    monkeypatch.setattr(transport, "SPIN_BACKOFF", backoff)
+    rx = UdpTransport("127.0.0.1", 0, listen=True)
+    tx = UdpTransport("127.0.0.1", rx.address[1], listen=False)
+    rx.spin_s = 0.002
+    try:
+        tx.send(b"waiting")
+        assert rx.recv(1.0) == b"waiting"
+        late = threading.Timer(0.05, tx.send, (b"late",))     # after the 2 ms spin: poll reads it
+        late.start()
+        assert rx.recv(2.0) == b"late"
+        t0 = time.perf_counter()
+        assert rx.recv(0.05) is None
+        assert 0.045 <= time.perf_counter() - t0 < 1.0
+        rx.spin_s = 0.2                                        # a spin longer than the timeout
+        t0 = time.perf_counter()
+        assert rx.recv(0.02) is None
+        assert time.perf_counter() - t0 < 0.15
+        assert rx.datagrams_received == 2
+    finally:
+        tx.close()
+        rx.close()
