@@ -10,15 +10,17 @@ from .config import (
     ControllerConfig,
     EstimatorOptions,
     Gains,
+    PartitionedOptions,
     RobustOptions,
     Targets,
     VehicleModel,
 )
 from .paper import PaperController
+from .partitioned import PartitionedController
 from .robust import RobustController
 from .types import Command, Measurement
 
-__all__ = ["make_controller", "ControllerConfig", "EstimatorOptions", "Gains", "RobustOptions",
+__all__ = ["make_controller", "ControllerConfig", "EstimatorOptions", "Gains", "PartitionedOptions", "RobustOptions",
            "Targets", "VehicleModel", "VARIANTS", "Command", "Measurement"]
 
 
@@ -36,4 +38,6 @@ def make_controller(cfg: ControllerConfig):
         raise ValueError(f"variant {cfg.variant!r} must not be given the true camera")
     if cfg.variant == "robust":
         return RobustController(cfg)
+    if cfg.variant == "partitioned":
+        return PartitionedController(cfg)
     return PaperController(cfg)

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-VARIANTS = ("paper", "paper-noadapt", "ibvs-calibrated", "robust")
+VARIANTS = ("paper", "paper-noadapt", "ibvs-calibrated", "robust", "partitioned")
 
 
 def _diag(*v):
@@ -51,14 +51,19 @@ class VehicleModel:
 
 @dataclass
 class Targets:
-    """Set points: z_bar (m, NED, so -55 is 55 m up), psi_bar (rad), y_d (2,) px."""
+    """Set points: z_bar (m, NED, so -55 is 55 m up), psi_bar (rad), y_d (2,) px; points_d
+    (n, 2) px or None: the desired image of n ground points (variant "partitioned", whose
+    z_bar / psi_bar are then only the starting targets the image moves)."""
 
     z_bar: float = -55.0
     psi_bar: float = 0.0
     y_d: np.ndarray = field(default_factory=lambda: np.array([382.0, 280.0]))
+    points_d: np.ndarray | None = None
 
     def __post_init__(self):
         self.y_d = np.asarray(self.y_d, float)
+        if self.points_d is not None:
+            self.points_d = np.asarray(self.points_d, float).reshape(-1, 2)
 
 
 @dataclass
@@ -158,6 +163,23 @@ class RobustOptions:
 
 
 @dataclass
+class PartitionedOptions:
+    """Outer loops of the variant "partitioned" (controller/partitioned.py).
+
+    k_psi, k_z : 1/s, gains of the yaw and height targets on the fitted rotation and log-scale.
+    yaw_rate_max : rad/s and climb_rate_max : m/s, bounds of the targets' rates.
+    height_hat_m : m, the guess of the camera's height above the points that scales the height
+        loop (its fixed point does not depend on it).
+    """
+
+    k_psi: float = 0.2
+    k_z: float = 0.15
+    yaw_rate_max: float = 0.05
+    climb_rate_max: float = 0.5
+    height_hat_m: float = 40.0
+
+
+@dataclass
 class ControllerConfig:
     """Everything `controller.make_controller` needs.
 
@@ -177,4 +199,5 @@ class ControllerConfig:
     gains: Gains = field(default_factory=Gains)
     estimator: EstimatorOptions = field(default_factory=EstimatorOptions)
     robust: RobustOptions = field(default_factory=RobustOptions)
+    partitioned: PartitionedOptions = field(default_factory=PartitionedOptions)
     mode: str = "torque"

@@ -29,12 +29,24 @@ whatever the estimate); only the loop gains change away from it.
 Commands (:func:`image_yaw_height_rates`): psi_bar' = k_psi delta, z_bar' = k_z H_hat ln(1/s)
 (NED z down: too high, s < 1, descends), each bounded; the chain of the single-point law tracks
 the moving targets. Units: rad, m, s; shapes stated per function. Pure math, no I/O.
+
+:class:`PartitionedController` (variant "partitioned") puts it together around the robust
+variant: the robust law servoes the centroid of the points (its feature pixel is the centroid,
+its y_d the desired centroid), and its height and yaw targets move at the rates above. While any
+point is out of view the robust law gets no pixel (it holds, as for one lost feature) and the
+targets stay where they are.
 """
 from __future__ import annotations
 
 import math
 
 import numpy as np
+
+from . import camera_model as cm
+from .backstepping import euler_to_R
+from .paper import P_PSI_BAR, P_YD_U, P_YD_V, P_Z_BAR
+from .robust import RobustController
+from .types import Command
 
 
 def level_pixels(pixels: np.ndarray, N3: np.ndarray, R_tilt: np.ndarray) -> np.ndarray:
@@ -144,3 +156,96 @@ def image_yaw_height_rates(s: float, delta: float, height_hat_m: float, k_psi: f
     psi_rate = min(max(k_psi * delta, -yaw_rate_max), yaw_rate_max)
     z_rate = k_z * height_hat_m * math.log(1.0 / s) if s > 0.0 else climb_rate_max
     return psi_rate, min(max(z_rate, -climb_rate_max), climb_rate_max)
+
+
+class PartitionedController:
+    """Variant "partitioned": several ground points, yaw and height from the image.
+
+    Parameters
+    ----------
+    cfg : controller.ControllerConfig
+        ``targets.points_d`` (n, 2) px, n >= 2: the desired image of the points, in the FMU's
+        point order; ``partitioned`` (PartitionedOptions) the outer loops' gains and bounds; the
+        rest as for "robust" (``theta0``: the estimate, from which N3-hat comes).
+    """
+
+    def __init__(self, cfg):
+        pts = cfg.targets.points_d
+        if pts is None or len(pts) < 2:
+            raise ValueError("variant 'partitioned' needs targets.points_d with at least 2 points")
+        self.cfg = cfg
+        self.points_d = np.asarray(pts, float)
+        self.inner = RobustController(cfg)
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to t = 0: the inner law's state and the targets of the configuration."""
+        self.inner.reset()
+        prm = self.inner._prm
+        prm[P_YD_U], prm[P_YD_V] = self.points_d.mean(axis=0)
+        self.t_prev: float | None = None
+        self.fit: tuple[float, float, np.ndarray] | None = None   # the last (s, delta, t)
+
+    @property
+    def z_bar(self) -> float:
+        """The height target the image has moved to, m (NED)."""
+        return float(self.inner._prm[P_Z_BAR])
+
+    @property
+    def psi_bar(self) -> float:
+        """The yaw target the image has moved to, rad."""
+        return float(self.inner._prm[P_PSI_BAR])
+
+    def n3_hat(self) -> np.ndarray:
+        """N3-hat (3, 3): the first three columns of the estimated projection matrix."""
+        return cm.split(cm.to39(self.inner.theta))[1][:, :3]
+
+    def step_points(self, t: float, z: np.ndarray, pixels: np.ndarray, visible: np.ndarray) -> Command:
+        """One control period.
+
+        Parameters
+        ----------
+        t : float
+            Time, s.
+        z : ndarray, shape (15,)
+            The packed measurement (controller.types.MEASUREMENT_LAYOUT); its pixel entries are
+            replaced by the centroid (not modified in place).
+        pixels : ndarray, shape (n, 2)
+            Every point's pixel, px, in the order of ``targets.points_d``.
+        visible : ndarray of bool, shape (n,)
+        """
+        op = self.cfg.partitioned
+        zc = np.array(z, float)
+        dt = 0.0 if self.t_prev is None else t - self.t_prev
+        self.t_prev = t
+        if bool(np.all(visible)):
+            zc[12:14] = np.mean(pixels, axis=0)
+            zc[14] = 1.0
+            n3 = self.n3_hat()
+            r_tilt = euler_to_R(0.0, 0.0, z[8]).T @ euler_to_R(z[6], z[7], z[8])
+            g = ground_coords(level_pixels(pixels, n3, r_tilt), n3)
+            g_d = ground_coords(self.points_d, n3)
+            if np.all(np.isfinite(g)):
+                self.fit = similarity_fit(g, g_d)
+                psi_rate, z_rate = image_yaw_height_rates(
+                    self.fit[0], self.fit[1], op.height_hat_m, op.k_psi, op.k_z, op.yaw_rate_max,
+                    op.climb_rate_max)
+                prm = self.inner._prm
+                prm[P_PSI_BAR] += psi_rate * dt
+                prm[P_Z_BAR] += z_rate * dt
+        else:
+            zc[12] = zc[13] = math.nan
+            zc[14] = 0.0
+        return self.inner.step_packed(t, zc)
+
+    def trace(self):
+        """The inner law's per-step diagnostics (theta_hat_norm, e_norm, e1_u, e1_v)."""
+        return self.inner.trace()
+
+    def diagnostics(self) -> dict:
+        """The inner law's diagnostics plus the moving targets and the last fit."""
+        out = self.inner.diagnostics()
+        out.update(z_bar=self.z_bar, psi_bar=self.psi_bar)
+        if self.fit is not None:
+            out.update(scale=self.fit[0], yaw_error=self.fit[1], translation=self.fit[2].copy())
+        return out

@@ -84,7 +84,8 @@ SCENARIO_SCHEMA: dict = {
             "y_d": {"type": "array", "items": NUMBER, "minItems": 2, "maxItems": 2},
         }, "set points: height (NED z, m), yaw (rad), desired pixel [u, v]"),
         "controller": _table({
-            "variant": {"enum": list(VARIANTS)},
+            # "partitioned" needs the FMU's several points in the run loops: not a scenario variant yet
+            "variant": {"enum": [v for v in VARIANTS if v != "partitioned"]},
             "mode": {"enum": ["torque", "rate"]},
             "K1": GAIN_MATRIX, "K2": GAIN_MATRIX, "K5": GAIN_MATRIX,
             "K1_rate": GAIN_MATRIX, "K2_rate": GAIN_MATRIX,

@@ -95,3 +95,56 @@ def test_rates_have_the_right_signs_and_bounds():
     psi_rate, z_rate = image_yaw_height_rates(2.0, -0.01, 20.0, 0.5, 0.2, 0.05, 1.0)
     assert psi_rate == pytest.approx(-0.005) and z_rate == -1.0       # too low: climb, bounded
     assert image_yaw_height_rates(1.0, 0.0, 20.0, 0.5, 0.2, 0.05, 1.0) == (0.0, 0.0)
+
+
+def _controller(kind="random", seed=1, goal=START + np.array([3.0, 3.0, 5.0]), psi_d=0.1):
+    import dataclasses
+
+    from controller import Targets, make_controller
+    from controller.scenario_camera import initial_theta
+    from run_core.scenario import load_scenario
+
+    yd = pixels(euler_to_R(0.0, 0.0, psi_d), goal)
+    cc = dataclasses.replace(load_scenario("robust").controller_cfg, variant="partitioned",
+                             theta0=initial_theta(CAM, kind, 0.3, seed=seed),
+                             targets=Targets(z_bar=START[2], psi_bar=0.0, y_d=yd.mean(0), points_d=yd))
+    return make_controller(cc), yd
+
+
+def test_partitioned_refuses_fewer_than_two_points():
+    import dataclasses
+
+    from controller import Targets, make_controller
+    from run_core.scenario import load_scenario
+
+    cc = load_scenario("robust").controller_cfg
+    for pts in (None, [[300.0, 200.0]]):
+        with pytest.raises(ValueError, match="at least 2 points"):
+            make_controller(dataclasses.replace(cc, variant="partitioned",
+                                                targets=Targets(points_d=pts)))
+
+
+def test_partitioned_converges_in_closed_loop_from_a_30_percent_estimate():
+    """The FMU flies; the four points are rendered by the closed-form pinhole above. From the
+    paper's start to a goal 3 m forward, 3 m right, 5 m lower and 0.1 rad of yaw, known only
+    through its image: < 1 px RMS, yaw within 1e-3 rad and height within 0.1 m by 40 s."""
+    from controller.types import MEASUREMENT_LAYOUT
+    from fmu_plant import Plant, ensure_fmu
+
+    goal, psi_d = START + np.array([3.0, 3.0, 5.0]), 0.1
+    ctrl, yd = _controller(goal=goal, psi_d=psi_d)
+    h, z = 0.002, np.empty(len(MEASUREMENT_LAYOUT))
+    with Plant(ensure_fmu(), {"x0": START[0], "y0": START[1], "z0": START[2]}) as p:
+        idx = np.array([p.output_vector_names.index(n) for n in MEASUREMENT_LAYOUT])
+        for k in range(int(40.0 / h) + 1):
+            p.output_vector().take(idx, out=z)
+            px = pixels(euler_to_R(z[6], z[7], z[8]), z[0:3])
+            visible = np.all((px >= 0) & (px < (768, 576)), axis=1)
+            cmd = ctrl.step_points(k * h, z, px, visible)
+            p.set_inputs(cmd.u, *cmd.tau)
+            p.do_step(h)
+    rms = float(np.sqrt(np.mean(np.sum((px - yd) ** 2, axis=1))))
+    assert rms < 1.0
+    assert abs(z[8] - psi_d) < 1e-3 and abs(z[2] - goal[2]) < 0.1
+    assert ctrl.psi_bar == pytest.approx(psi_d, abs=1e-3)      # the image moved the targets there
+    assert ctrl.z_bar == pytest.approx(goal[2], abs=0.1)
