@@ -11,12 +11,23 @@ import hashlib
 import uuid
 from xml.sax.saxutils import escape, quoteattr
 
-from .variables import FMI3_EXTRA_VARIABLES, STATE_NAMES, UNITS, VARIABLES, by_name
+from .variables import (
+    FEATURE_OUTPUT_NAMES,
+    FEATURE_POSITION_NAMES,
+    FEATURE_VISIBLE_NAMES,
+    FMI3_EXTRA_VARIABLES,
+    MAX_FEATURES,
+    N_EVENT_INDICATORS_PER_FEATURE,
+    STATE_NAMES,
+    UNITS,
+    VARIABLES,
+    by_name,
+)
 
 MODEL_IDENTIFIER = "Helicopter"
 MODEL_NAME = "Helicopter"
 FMU_VERSION = "0.1.0"
-N_EVENT_INDICATORS = 5
+N_EVENT_INDICATORS = N_EVENT_INDICATORS_PER_FEATURE * MAX_FEATURES  # 5 per feature point
 
 # Structural dependencies of the outputs and derivatives on states and inputs (ME knowns).
 # Listing a dependency that is numerically zero is allowed; omitting a real one is not.
@@ -26,13 +37,13 @@ _OUTPUT_DEPS: dict[str, tuple[str, ...] | None] = {
     "phi": _Q,
     "theta": _Q,
     "psi": _Q,
-    "img_u": ("x", "y", "z", *_Q),
-    "img_v": ("x", "y", "z", *_Q),
-    "depth": ("x", "y", "z", *_Q),
+    # every point's pixel and depth (point 1: img_u, img_v, depth; point k: img_u_k, ...)
+    **{n: ("x", "y", "z", *_Q) for names in FEATURE_OUTPUT_NAMES for n in names},
     "acc_x": (),  # specific force = -u/m e3 in body axes: x, y components are identically 0
     "acc_y": (),
     "acc_z": ("u",),
-    "visible": None,  # discrete (changes at state events only): dependencies omitted = all
+    # discrete (changes at state events only): dependencies omitted = all
+    **{n: None for n in FEATURE_VISIBLE_NAMES},
 }
 _DER_DEPS: dict[str, tuple[str, ...]] = {
     "x": ("vx",),
@@ -180,7 +191,8 @@ def _unit_lines(units: list[str]) -> list[str]:
 
 def model_description_fmi3() -> str:
     """FMI 3.0 modelDescription.xml: the 2.0 table (same names, VRs, units, starts) as Float64 /
-    Boolean variables, plus ``time`` (independent) and the 5 event-indicator variables."""
+    Boolean variables, plus ``time`` (independent) and the event-indicator variables (5 per
+    feature point)."""
     allv = (*VARIABLES, *FMI3_EXTRA_VARIABLES)
     vr = {v.name: v.vr for v in allv}
     units = sorted({v.unit for v in allv if v.unit})
@@ -271,6 +283,9 @@ def _ranges() -> dict[str, tuple[int, int]]:
         assert vrs == list(range(vrs[0], vrs[0] + len(vrs))), f"{k} value references not contiguous"
         out[k] = (vrs[0], len(vrs))
     assert out["param"][0] == 0, "fmi_common.c assumes the parameters start at value reference 0"
+    bools = [v for v in VARIABLES if v.type == "Boolean"]
+    assert [v.name for v in bools] == list(FEATURE_VISIBLE_NAMES), "Booleans = visible flags, point order"
+    assert [v.vr for v in bools] == list(range(bools[0].vr, bools[0].vr + MAX_FEATURES))
     return out
 
 
@@ -296,6 +311,7 @@ def c_header() -> str:
     assert extra[0].name == "time" and extra[0].vr == VARIABLES[-1].vr + 1
     assert [v.vr for v in extra] == list(range(extra[0].vr, extra[0].vr + len(extra)))
     assert len(extra) == 1 + N_EVENT_INDICATORS
+    assert N_EVENT_INDICATORS == N_EVENT_INDICATORS_PER_FEATURE * MAX_FEATURES
     L += ["", "/* FMI 3.0 only: the independent variable, then the event-indicator variables */"]
     for v in extra:
         L.append(f"#define VR_{c_ident(v.name)} {v.vr}u")
@@ -313,6 +329,20 @@ def c_header() -> str:
         f"#define HV_VR_FIRST_DER {r['der'][0]}u",
         f"#define HV_N_STATES {len(STATE_NAMES)}",
         f"#define HV_N_EVENT_INDICATORS {N_EVENT_INDICATORS}",
+        "",
+        "/* feature points: a fixed maximum (variables.MAX_FEATURES), the parameter n_features",
+        "   says how many are active; point k (0-based here, 1-based in the names) has",
+        "   HV_N_EI_PER_FEATURE event indicators from index k * HV_N_EI_PER_FEATURE */",
+        f"#define HV_MAX_FEATURES {MAX_FEATURES}",
+        f"#define HV_N_EI_PER_FEATURE {N_EVENT_INDICATORS_PER_FEATURE}",
+        "/* VRs of point k's position (x, y, z), its outputs (img_u, img_v, depth), its visible flag */",
+        "#define HV_FEATURE_POS_VRS { "
+        + ", ".join("{ " + ", ".join(f"VR_{n}" for n in names) + " }" for names in FEATURE_POSITION_NAMES)
+        + " }",
+        "#define HV_FEATURE_OUT_VRS { "
+        + ", ".join("{ " + ", ".join(f"VR_{n}" for n in names) + " }" for names in FEATURE_OUTPUT_NAMES)
+        + " }",
+        "#define HV_FEATURE_VISIBLE_VRS { " + ", ".join(f"VR_{n}" for n in FEATURE_VISIBLE_NAMES) + " }",
         f"#define HV_VR_FIRST_EXTRA {extra[0].vr}u",
         f"#define HV_N_EXTRA {len(extra)}",
         f"#define HV_VR_TIME VR_{extra[0].name}",
@@ -353,8 +383,9 @@ def variables_markdown() -> str:
         "Generated from `fmu_plant/variables.py` (`helivs fmu-docs`); do not edit by hand.",
         "Frames: NED inertial, FRD body, R maps body -> NED, Euler ZYX. SI units, pixels for images.",
         "Parameters are `fixed` (settable before `fmi2ExitInitializationMode` only); start values are the",
-        "paper's Section IV values. Inputs and outputs are `continuous` Reals except `visible`",
-        "(Boolean, `discrete`: in Model Exchange it changes at state events, 5 event indicators).",
+        "paper's Section IV values. Inputs and outputs are `continuous` Reals except `visible` and",
+        f"`visible_2` ... `visible_{MAX_FEATURES}` (Boolean, `discrete`: in Model Exchange they change at state",
+        f"events, {N_EVENT_INDICATORS_PER_FEATURE} event indicators per feature point, {N_EVENT_INDICATORS} in all).",
         "",
         "| name | causality | unit | paper symbol | description | start | vr |",
         "|---|---|---|---|---|---|---|",
@@ -380,19 +411,30 @@ def variables_markdown() -> str:
         "- `acc_*` is the specific force in body axes, `R^T (dv/dt - g e3) = (0, 0, -u/m)` for this model.",
         "- `der(...)` are local variables (state derivatives for Model Exchange).",
         "  Continuous-state order: " + ", ".join(f"`{s}`" for s in STATE_NAMES) + ".",
-        f"- `visible` is value reference {by_name('visible').vr} (Boolean); all others are Real.",
+        f"- Feature points: a fixed maximum of {MAX_FEATURES} (FMI 2.0 has no structural parameters), numbered",
+        f"  k = 1..{MAX_FEATURES}; `n_features` (an integer 1..{MAX_FEATURES}, default 1; any other value fails",
+        "  `fmi2ExitInitializationMode` with fmi2Error) says how many are active. Point 1 has the",
+        "  single-point names `feat_x/y/z`, `img_u`, `img_v`, `depth`, `visible`; point k >= 2 has",
+        "  `feat_k_x/y/z`, `img_u_k`, `img_v_k`, `depth_k`, `visible_k`. Every point uses the same",
+        "  projection (eq. 5, above). The outputs of an inactive point (k > n_features) are 0, its",
+        "  `visible_k` false and its event indicators 0. Point 1 is always active: its outputs do not",
+        "  depend on `n_features` (bit for bit).",
+        f"- `visible` is value reference {by_name('visible').vr}, `visible_k` is {by_name('visible').vr} + k - 1 (Boolean);",
+        "  all others are Real.",
         "- Co-Simulation: `fmi2DoStep` integrates with classical RK4, `ceil(h / h_max)` equal sub-steps,",
         "  the quaternion renormalised after each; inputs are held over the step (zero-order hold).",
         "  `h_max = 0.5 ms`: at the 2 ms step of the project the RK4 error is ~1e-12 m over 10 s of",
         "  controller-like flight, and at body rates of ~5 rad/s halving h_max cuts it 16x (tested).",
         "- Model Exchange: 13 continuous states (above), no renormalisation by the FMU (the importer",
-        "  integrates; R is always built from q/|q|); 5 event indicators are continuous functions of",
-        "  the state whose signs decide `visible`, which changes at those state events only.",
+        "  integrates; R is always built from q/|q|); the event indicators (5 per feature point,",
+        "  point k's at indices 5 (k - 1) .. 5 k - 1) are continuous functions of the state whose",
+        "  signs decide `visible_k`, which changes at those state events only.",
         "- Directional derivatives (CS and ME; knowns: inputs and states, unknowns: Real outputs and",
         "  `der(...)`): central differences in C with h = eps^(1/3) max(1, |k|), relative accuracy",
         "  ~1e-10 (truncation h^2 and rounding eps/h balanced).",
         "- Errors: non-finite inputs/parameters (rejected by `fmi2SetReal`, not applied); m, Ixx, Iyy,",
-        "  Izz, a_u, a_v, img_width, img_height, h_max <= 0 and an Rc that is not a rotation",
+        "  Izz, a_u, a_v, img_width, img_height, h_max <= 0, an n_features that is not an integer",
+        f"  1..{MAX_FEATURES} and an Rc that is not a rotation",
         "  (max |Rc^T Rc - I| > 1e-6 or |det Rc - 1| > 1e-6) are rejected by",
         "  `fmi2ExitInitializationMode`; a state that diverges (non-finite, |v| > 1e4 m/s,",
         "  |w| > 1e3 rad/s, |position| > 1e9 m) makes `fmi2DoStep` return fmi2Error with the state",

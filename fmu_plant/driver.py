@@ -258,8 +258,9 @@ class Plant:
         self._nx = c_size_t(nx)
         self._x_buf = (c_double * nx)()
         self._dx_buf = (c_double * nx)()
-        self._z_buf = (c_double * 5)()
-        self._nz = c_size_t(5)
+        nz = int(self.model_description.numberOfEventIndicators)  # 5 per feature point
+        self._z_buf = (c_double * nz)()
+        self._nz = c_size_t(nz)
         self._h_max = float(self.params.get("h_max", PARAMETER_DEFAULTS["h_max"]))
 
     def _initialize(self) -> None:

@@ -5,8 +5,15 @@ The build (:mod:`fmu_plant.build`) generates both ``modelDescription.xml`` and t
 ``docs/fmu_variables.md`` is written from it too (``helivs fmu-docs``).
 
 Value references are assigned here once, in table order: all Real variables first (parameters,
-inputs, outputs, state derivatives), then the single Boolean output ``visible``. The C code only
-ever uses the generated ``VR_<name>`` macros, never literal numbers.
+inputs, outputs, state derivatives), then the Boolean outputs ``visible``, ``visible_2`` ...
+``visible_8``. The C code only ever uses the generated ``VR_<name>`` macros, never literal numbers.
+
+Feature points: the FMU has a fixed maximum of :data:`MAX_FEATURES` (8) points, numbered k = 1..8;
+the parameter ``n_features`` (an integer 1..8, default 1) says how many are active (FMI 2.0 has no
+structural parameters, so every point's variables always exist). Point 1 keeps the single-point
+names (``feat_x/y/z``, ``img_u``, ``img_v``, ``depth``, ``visible``); point k >= 2 is
+``feat_k_x/y/z``, ``img_u_k``, ``img_v_k``, ``depth_k``, ``visible_k`` (:func:`feature_names`).
+The outputs of an inactive point (k > n_features) are 0 and its ``visible_k`` false.
 
 Paper = the reference paper, eqs. 1-5; docs/model.md documents the choices for P, tau, c1 and c2.
 """
@@ -28,7 +35,49 @@ __all__ = [
     "D_Q",
     "by_name",
     "FMI3_EXTRA_VARIABLES",
+    "MAX_FEATURES",
+    "N_EVENT_INDICATORS_PER_FEATURE",
+    "feature_names",
+    "FEATURE_POSITION_NAMES",
+    "FEATURE_OUTPUT_NAMES",
+    "FEATURE_VISIBLE_NAMES",
 ]
+
+#: Fixed maximum number of feature points (the one home of this number: generated into the C
+#: header as HV_MAX_FEATURES). ``n_features`` (1..MAX_FEATURES) says how many are active.
+MAX_FEATURES = 8
+#: event indicators per feature point (depth, u min, u max, v min, v max: see model.c)
+N_EVENT_INDICATORS_PER_FEATURE = 5
+
+
+def feature_names(k: int) -> dict[str, str]:
+    """FMU variable names of feature point ``k`` (1-based, 1..MAX_FEATURES), by role: ``feat_x``,
+    ``feat_y``, ``feat_z`` (parameters, NED m), ``img_u``, ``img_v`` (px), ``depth`` (m),
+    ``visible`` (Boolean). Point 1 has the single-point names (``feature_names(1)["img_u"] ==
+    "img_u"``); point k >= 2 has ``feat_k_x``, ..., ``img_u_k``, ``img_v_k``, ``depth_k``,
+    ``visible_k``."""
+    if not (isinstance(k, int) and 1 <= k <= MAX_FEATURES):
+        raise ValueError(f"feature point k must be an integer 1..{MAX_FEATURES}, not {k!r}")
+    if k == 1:
+        return {r: r for r in ("feat_x", "feat_y", "feat_z", "img_u", "img_v", "depth", "visible")}
+    return {
+        **{f"feat_{c}": f"feat_{k}_{c}" for c in "xyz"},
+        **{r: f"{r}_{k}" for r in ("img_u", "img_v", "depth", "visible")},
+    }
+
+
+#: (feat_x, feat_y, feat_z) names of each point, k = 1..MAX_FEATURES
+FEATURE_POSITION_NAMES: tuple[tuple[str, str, str], ...] = tuple(
+    (f["feat_x"], f["feat_y"], f["feat_z"]) for f in map(feature_names, range(1, MAX_FEATURES + 1))
+)
+#: (img_u, img_v, depth) names of each point, k = 1..MAX_FEATURES
+FEATURE_OUTPUT_NAMES: tuple[tuple[str, str, str], ...] = tuple(
+    (f["img_u"], f["img_v"], f["depth"]) for f in map(feature_names, range(1, MAX_FEATURES + 1))
+)
+#: visible flag name of each point, k = 1..MAX_FEATURES
+FEATURE_VISIBLE_NAMES: tuple[str, ...] = tuple(
+    feature_names(k)["visible"] for k in range(1, MAX_FEATURES + 1)
+)
 
 # --- derived defaults (paper Section IV + docs/model.md) ------------------------------------------
 M = 4.5
@@ -98,8 +147,29 @@ for _i in range(3):
         )
 for _k, _v in zip("xyz", (0.4, 0.0, 0.2)):
     _PARAMS.append(_p(f"tc_{_k}", _v, "m", f"T_c translation {_k}", f"camera position in the body frame, {_k}"))
-for _k, _v in zip("xyz", (50.0, -50.0, -10.0)):
-    _PARAMS.append(_p(f"feat_{_k}", _v, "m", f"^i x_{_k}", f"feature point G in NED, {_k}"))
+_FEAT1 = (50.0, -50.0, -10.0)
+for _k, _v in zip("xyz", _FEAT1):
+    _PARAMS.append(_p(f"feat_{_k}", _v, "m", f"^i x_{_k}", f"feature point G in NED, {_k} (point 1)"))
+_PARAMS.append(
+    _p(
+        "n_features",
+        1.0,
+        "1",
+        "-",
+        f"number of active feature points: an integer 1..{MAX_FEATURES} (fixed maximum "
+        f"{MAX_FEATURES}; FMI 2.0 has no structural parameters); points above it output 0, "
+        "visible false",
+    )
+)
+# default positions of points 2..8: a 2 m square grid around point 1 at its height (inactive
+# unless n_features says so)
+_GRID = ((2.0, 0.0), (0.0, 2.0), (-2.0, 0.0), (0.0, -2.0), (2.0, 2.0), (-2.0, 2.0), (-2.0, -2.0))
+assert len(_GRID) == MAX_FEATURES - 1
+for _n, (_dx, _dy) in enumerate(_GRID, start=2):
+    for _k, _v in zip("xyz", (_FEAT1[0] + _dx, _FEAT1[1] + _dy, _FEAT1[2])):
+        _PARAMS.append(
+            _p(f"feat_{_n}_{_k}", _v, "m", f"^i x_{_k} (point {_n})", f"feature point {_n} in NED, {_k}")
+        )
 for _k, _v in zip("xyz", (13.0, -55.0, -55.0)):
     _PARAMS.append(_p(f"{_k}0", _v, "m", f"^i xi_{_k}(0)", f"initial NED position {_k}"))
 for _k in "xyz":
@@ -145,6 +215,15 @@ _OUTPUTS_REAL = [
     _o("img_u", "px", "y_1", "feature pixel u (eq. 5); the projection even when not visible, 0 if depth == 0"),
     _o("img_v", "px", "y_2", "feature pixel v (eq. 5); the projection even when not visible, 0 if depth == 0"),
     _o("depth", "m", "c_z", "feature depth along the optical axis (eq. 5)"),
+    *(
+        _o(name, unit, sym + f" (point {_n})", f"point {_n}: " + desc)
+        for _n in range(2, MAX_FEATURES + 1)
+        for name, unit, sym, desc in (
+            (f"img_u_{_n}", "px", "y_1", "pixel u (eq. 5) if active (n_features >= k), else 0"),
+            (f"img_v_{_n}", "px", "y_2", "pixel v (eq. 5) if active (n_features >= k), else 0"),
+            (f"depth_{_n}", "m", "c_z", "depth along the optical axis (eq. 5) if active, else 0"),
+        )
+    ),
     _o("acc_x", "m/s2", "-", "specific force, body x (accelerometer)"),
     _o("acc_y", "m/s2", "-", "specific force, body y (accelerometer)"),
     _o("acc_z", "m/s2", "-", "specific force, body z (accelerometer); -g in hover"),
@@ -177,7 +256,17 @@ _BOOL_OUTPUTS = [
         "-",
         "feature in front of the camera (depth > 0) and inside the image",
         "Boolean",
-    )
+    ),
+    *(
+        _o(
+            f"visible_{_n}",
+            "",
+            "-",
+            f"point {_n} active, in front of the camera (depth > 0) and inside the image",
+            "Boolean",
+        )
+        for _n in range(2, MAX_FEATURES + 1)
+    ),
 ]
 
 
@@ -201,7 +290,12 @@ INPUT_NAMES: tuple[str, ...] = tuple(v.name for v in VARIABLES if v.causality ==
 OUTPUT_NAMES: tuple[str, ...] = tuple(
     "x y z vx vy vz phi theta psi p q r qw qx qy qz img_u img_v depth visible acc_x acc_y acc_z".split()
 )
-assert set(OUTPUT_NAMES) == {v.name for v in VARIABLES if v.causality == "output"}
+#: the outputs of points 2..MAX_FEATURES (not in OUTPUT_NAMES, which stays the single-point set
+#: that the loops read every step; see Plant.features())
+_EXTRA_FEATURE_OUTPUTS = {n for k in range(1, MAX_FEATURES) for n in (*FEATURE_OUTPUT_NAMES[k], FEATURE_VISIBLE_NAMES[k])}
+assert set(OUTPUT_NAMES) | _EXTRA_FEATURE_OUTPUTS == {v.name for v in VARIABLES if v.causality == "output"}
+assert not set(OUTPUT_NAMES) & _EXTRA_FEATURE_OUTPUTS
+assert [v.name for v in VARIABLES if v.type == "Boolean"] == list(FEATURE_VISIBLE_NAMES)
 PARAMETER_DEFAULTS: dict[str, float] = {
     v.name: float(v.start) for v in VARIABLES if v.causality == "parameter"  # type: ignore[arg-type]
 }
@@ -230,14 +324,28 @@ UNITS: dict[str, dict[str, int] | None] = {
 # FMI 3.0 declares the independent variable (time) as a variable, and its event indicators are
 # variables referenced by ModelStructure/EventIndicator. They take the value references after the
 # table above (which the 2.0 and 3.0 FMUs share unchanged: same names, units, starts, VRs) and are
-# not part of the FMI 2.0 FMU. The indicators are those of model.c (hv_event_indicators), in order.
-_EI = [
-    ("ei_depth", "m", "event indicator z0 = depth (visible needs > 0)"),
-    ("ei_u_min", "px.m", "event indicator z1 = a_u p_c,x + u0 p_c,z (>= 0 <=> img_u >= 0)"),
-    ("ei_u_max", "px.m", "event indicator z2 = (img_width - u0) p_c,z - a_u p_c,x (> 0 <=> img_u < img_width)"),
-    ("ei_v_min", "px.m", "event indicator z3 = a_v p_c,y + v0 p_c,z (>= 0 <=> img_v >= 0)"),
-    ("ei_v_max", "px.m", "event indicator z4 = (img_height - v0) p_c,z - a_v p_c,y (> 0 <=> img_v < img_height)"),
-]
+# not part of the FMI 2.0 FMU. The indicators are those of model.c (hv_event_indicators), in order:
+# 5 per feature point (point 1: ei_depth ... ei_v_max, point k: ei_depth_k ... ei_v_max_k); those of
+# an inactive point are 0.
+
+def _ei(k: int) -> list[tuple[str, str, str]]:
+    """The 5 event indicators of feature point k (1-based): names, units, descriptions."""
+    f, sfx, i0 = feature_names(k), "" if k == 1 else f"_{k}", N_EVENT_INDICATORS_PER_FEATURE * (k - 1)
+    u, v, d = f["img_u"], f["img_v"], f["depth"]
+    pre = "" if k == 1 else f"point {k} (0 while inactive): "
+    return [
+        (f"ei_depth{sfx}", "m", f"{pre}event indicator z{i0} = {d} (visible needs > 0)"),
+        (f"ei_u_min{sfx}", "px.m", f"{pre}event indicator z{i0 + 1} = a_u p_c,x + u0 p_c,z (>= 0 <=> {u} >= 0)"),
+        (f"ei_u_max{sfx}", "px.m",
+         f"{pre}event indicator z{i0 + 2} = (img_width - u0) p_c,z - a_u p_c,x (> 0 <=> {u} < img_width)"),
+        (f"ei_v_min{sfx}", "px.m", f"{pre}event indicator z{i0 + 3} = a_v p_c,y + v0 p_c,z (>= 0 <=> {v} >= 0)"),
+        (f"ei_v_max{sfx}", "px.m",
+         f"{pre}event indicator z{i0 + 4} = (img_height - v0) p_c,z - a_v p_c,y (> 0 <=> {v} < img_height)"),
+    ]
+
+
+_EI = [e for k in range(1, MAX_FEATURES + 1) for e in _ei(k)]
+assert len(_EI) == N_EVENT_INDICATORS_PER_FEATURE * MAX_FEATURES
 FMI3_EXTRA_VARIABLES: tuple[Variable, ...] = tuple(
     Variable(**{**v.__dict__, "vr": len(VARIABLES) + i})
     for i, v in enumerate(

@@ -188,12 +188,11 @@ fmi2Status fmi2SetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t
 fmi2Status fmi2GetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
                           fmi2Boolean value[]) {
     size_t i;
-    int vis;
     BEGIN("fmi2GetBoolean", ST_GET);
     if (nvr == 0) return fmi2OK;
     if (!vr || !value) return (fmi2Status)hv_log_error(S, "fmi2GetBoolean: NULL argument");
-    if (hv_get_visible(S, "fmi2GetBoolean", VRS(vr), nvr, &vis) != HVS_OK) return fmi2Error;
-    for (i = 0; i < nvr; i++) value[i] = vis ? fmi2True : fmi2False;
+    if (hv_check_booleans(S, "fmi2GetBoolean", VRS(vr), nvr) != HVS_OK) return fmi2Error;
+    for (i = 0; i < nvr; i++) value[i] = hv_boolean_value(S, vr[i]) ? fmi2True : fmi2False;
     return fmi2OK;
 }
 

@@ -230,7 +230,7 @@ fmi3Status fmi3Reset(fmi3Instance instance) {
 
 /* ------------------------------------------------------------------------------------------ */
 /* getters and setters: Float64 (the Reals of the 2.0 FMU, plus time and the event indicators)
-   and Boolean (visible); no variables of the other types */
+   and Boolean (the visible flags); no variables of the other types */
 
 fmi3Status fmi3GetFloat64(fmi3Instance instance, const fmi3ValueReference valueReferences[],
                           size_t nValueReferences, fmi3Float64 values[], size_t nValues) {
@@ -249,15 +249,15 @@ fmi3Status fmi3SetFloat64(fmi3Instance instance, const fmi3ValueReference valueR
 fmi3Status fmi3GetBoolean(fmi3Instance instance, const fmi3ValueReference valueReferences[],
                           size_t nValueReferences, fmi3Boolean values[], size_t nValues) {
     size_t i;
-    int vis;
     BEGIN("fmi3GetBoolean", ST_GET);
     if (check_n_values(S, "fmi3GetBoolean", nValueReferences, nValues) != HVS_OK) return fmi3Error;
     if (nValueReferences == 0) return fmi3OK;
     if (!valueReferences || !values)
         return (fmi3Status)hv_log_error(S, "fmi3GetBoolean: NULL argument");
-    if (hv_get_visible(S, "fmi3GetBoolean", valueReferences, nValueReferences, &vis) != HVS_OK)
+    if (hv_check_booleans(S, "fmi3GetBoolean", valueReferences, nValueReferences) != HVS_OK)
         return fmi3Error;
-    for (i = 0; i < nValueReferences; i++) values[i] = vis ? fmi3True : fmi3False;
+    for (i = 0; i < nValueReferences; i++)
+        values[i] = hv_boolean_value(S, valueReferences[i]) ? fmi3True : fmi3False;
     return fmi3OK;
 }
 

@@ -170,7 +170,7 @@ int hv_exit_initialization_mode(HvCommon *c) {
     }
     hv_compute(c->d.v, c->d.xs);
     c->d.dirty = 0;
-    c->d.visible = hv_visible(c->d.v, c->d.xs);
+    hv_visibility(c->d.v, c->d.xs, c->d.visible);
     c->d.mode = c->d.is_me ? ST_EVENT : ST_STEP_COMPLETE;
     hv_log_event(c, "left InitializationMode -> %s", hv_mode_name(c, c->d.mode));
     return status;
@@ -275,27 +275,36 @@ int hv_set_reals(HvCommon *c, const char *fn, const uint32_t vr[], size_t nvr, c
     return HVS_OK;
 }
 
-int hv_get_visible(HvCommon *c, const char *fn, const uint32_t vr[], size_t nvr, int *visible) {
+static int boolean_index(uint32_t vr) { /* point index of a visible flag's VR, or -1 */
+    return (vr >= HV_VR_FIRST_BOOLEAN && vr < HV_VR_FIRST_BOOLEAN + HV_N_BOOLEAN)
+               ? (int)(vr - HV_VR_FIRST_BOOLEAN)
+               : -1;
+}
+
+int hv_check_booleans(HvCommon *c, const char *fn, const uint32_t vr[], size_t nvr) {
     size_t i;
     for (i = 0; i < nvr; i++) {
-        if (vr[i] != VR_visible)
+        if (boolean_index(vr[i]) < 0)
             return hv_log_error(c, "%s: %u is not the value reference of a Boolean", fn,
                                 (unsigned)vr[i]);
     }
     if (c->d.mode & ST_INIT) {
-        /* initial unknown: computed from the parameters */
+        /* initial unknowns: computed from the parameters */
         hv_update(&c->d);
-        c->d.visible = hv_visible(c->d.v, c->d.xs);
+        hv_visibility(c->d.v, c->d.xs, c->d.visible);
     }
-    *visible = c->d.visible ? 1 : 0;
     return HVS_OK;
+}
+
+int hv_boolean_value(const HvCommon *c, uint32_t vr) {
+    return c->d.visible[boolean_index(vr)] ? 1 : 0;
 }
 
 int hv_set_booleans(HvCommon *c, const char *fn, const uint32_t vr[], size_t nvr) {
     if (nvr == 0) return HVS_OK;
-    if (vr && vr[0] == VR_visible)
+    if (vr && boolean_index(vr[0]) >= 0)
         return hv_log_error(c, "%s: %s is an output (read only)", fn,
-                            hv_boolean_names[VR_visible - HV_VR_FIRST_BOOLEAN]);
+                            hv_boolean_names[boolean_index(vr[0])]);
     return hv_log_error(c, "%s: %u is not the value reference of a Boolean input", fn,
                         vr ? (unsigned)vr[0] : 0u);
 }
@@ -391,7 +400,7 @@ int hv_deserialize(HvCommon *c, const char *fn, const void *buf, size_t size, vo
  *   h_j = eps^(1/3) * max(1, |k_j|)  (eps^(1/3) ~ 6.1e-6).
  * Truncation error ~ h^2 |f'''| / 6 and rounding ~ eps |f| / h balance at h ~ eps^(1/3), giving a
  * relative accuracy ~ eps^(2/3) ~ 4e-11 for the smooth functions of this model (the only
- * non-smooth output, `visible`, is Boolean and not differentiated). Knowns: Real inputs and, in
+ * non-smooth outputs, `visible` and `visible_k`, are Boolean and not differentiated). Knowns: Real inputs and, in
  * ME, continuous states (their output VRs); CS/ME both supported. Unknowns: any Real output or
  * state derivative.
  */
@@ -506,7 +515,7 @@ int hv_do_step(HvCommon *c, const char *fn, double t, double h) {
     }
     c->d.time = t + h;
     c->d.dirty = 1;
-    c->d.visible = hv_visible(c->d.v, c->d.xs);
+    hv_visibility(c->d.v, c->d.xs, c->d.visible);
     return HVS_OK;
 }
 
@@ -514,11 +523,15 @@ int hv_do_step(HvCommon *c, const char *fn, double t, double h) {
 /* Model Exchange */
 
 void hv_update_discrete_states(HvCommon *c) {
-    int vis;
+    int32_t vis[HV_MAX_FEATURES];
+    int k;
     hv_update(&c->d);
-    vis = hv_visible(c->d.v, c->d.xs);
-    if (vis != c->d.visible) hv_log_event(c, "t = %g: visible -> %d", c->d.time, vis);
-    c->d.visible = vis;
+    hv_visibility(c->d.v, c->d.xs, vis);
+    for (k = 0; k < HV_MAX_FEATURES; k++) {
+        if (vis[k] != c->d.visible[k])
+            hv_log_event(c, "t = %g: %s -> %d", c->d.time, hv_boolean_names[k], (int)vis[k]);
+        c->d.visible[k] = vis[k];
+    }
 }
 
 int hv_completed_integrator_step(HvCommon *c) {

@@ -47,7 +47,7 @@ enum {
 /* ME: continuous states, derivatives, event indicators */
 #define ST_ME_EVAL (ST_INIT | ST_EVENT | ST_CONT | ST_TERMINATED | ST_ERROR)
 
-#define HV_STATE_VERSION 1u
+#define HV_STATE_VERSION 2u /* 2: one visible flag per feature point */
 
 /* Everything that makes up the FMU state: POD only (memcpy-able, serialisable) */
 typedef struct {
@@ -58,10 +58,10 @@ typedef struct {
     double v[HV_N_REAL]; /* parameters, inputs (stored); outputs, derivatives (computed cache) */
     double xs[HV_N_STATES];
     double time;
-    int32_t visible; /* latched at events (ME) / communication points (CS) */
+    int32_t visible[HV_MAX_FEATURES]; /* per feature point: latched at events (ME) /
+                                         communication points (CS) */
     int32_t mode;
     int32_t dirty; /* v[outputs], v[derivatives] out of date */
-    int32_t pad_;
 } HvData;
 
 typedef struct HvCommon HvCommon;
@@ -130,8 +130,11 @@ int hv_is_input(uint32_t vr);
 int hv_state_index_of(uint32_t vr);
 int hv_get_reals(HvCommon *c, const char *fn, const uint32_t vr[], size_t nvr, double value[]);
 int hv_set_reals(HvCommon *c, const char *fn, const uint32_t vr[], size_t nvr, const double value[]);
-/* validates the Boolean value references (only `visible`), returns its current value in *visible */
-int hv_get_visible(HvCommon *c, const char *fn, const uint32_t vr[], size_t nvr, int *visible);
+/* validates the Boolean value references (the visible flags `visible`, `visible_2`, ...; in
+   InitializationMode it also computes them) */
+int hv_check_booleans(HvCommon *c, const char *fn, const uint32_t vr[], size_t nvr);
+/* the current value (0/1) of a visible flag; vr validated by hv_check_booleans */
+int hv_boolean_value(const HvCommon *c, uint32_t vr);
 int hv_set_booleans(HvCommon *c, const char *fn, const uint32_t vr[], size_t nvr);
 /* a call for a type the model has no variable of: OK for nvr == 0, else an error */
 int hv_no_variables(HvCommon *c, const char *fn, const char *type, const uint32_t vr[], size_t nvr);
@@ -157,7 +160,7 @@ int hv_adjoint_derivative(HvCommon *c, const char *fn, const uint32_t unknowns[]
 int hv_do_step(HvCommon *c, const char *fn, double t, double h);
 
 /* --- Model Exchange ------------------------------------------------------------------------------ */
-void hv_update_discrete_states(HvCommon *c); /* re-latches `visible` (event mode) */
+void hv_update_discrete_states(HvCommon *c); /* re-latches the visible flags (event mode) */
 int hv_completed_integrator_step(HvCommon *c);
 int hv_set_time(HvCommon *c, const char *fn, double t);
 int hv_set_continuous_states(HvCommon *c, const char *fn, const double x[], size_t nx);

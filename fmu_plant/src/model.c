@@ -8,6 +8,10 @@
  *   (5) p_b = R^T (feat - xi), p_c = Rc^T (p_b - tc), depth = p_c,z,
  *       img = (a_u p_c,x / p_c,z + u0, a_v p_c,y / p_c,z + v0)
  *
+ * Eq. 5 holds for each of the feature points k = 1..n_features (of a fixed maximum
+ * HV_MAX_FEATURES; one function, camera_point + project, applied per point); the outputs of the
+ * inactive points are 0.
+ *
  * R is always built from the normalised quaternion, so outputs and derivatives are those of the
  * attitude q / |q| (an importer's integrator in Model Exchange need not keep |q| = 1).
  */
@@ -111,14 +115,29 @@ void hv_derivatives(const double *v, const double *xs, double *dx) {
     dx[HV_S_r] = M2 / Izz;
 }
 
-/* feature in camera coordinates (eq. 5) */
-static void camera_point(const double *v, const double *xs, double pc[3]) {
-    double R[3][3], d[3], pb[3];
+/* the feature points: VRs of point k's position and outputs, k = 0..HV_MAX_FEATURES-1 (the
+   0-based index of the point the names call k + 1: point 0 is feat_x/img_u/..., point 1 is
+   feat_2_x/img_u_2/...) */
+static const unsigned feat_pos_vr[HV_MAX_FEATURES][3] = HV_FEATURE_POS_VRS;
+static const unsigned feat_out_vr[HV_MAX_FEATURES][3] = HV_FEATURE_OUT_VRS;
+
+int hv_n_active(const double *v) {
+    const double n = P(n_features);
+    if (!(n >= 1.0)) return 1; /* also NaN; hv_check_parameters rejects such values */
+    if (n >= (double)HV_MAX_FEATURES) return HV_MAX_FEATURES;
+    return (int)n;
+}
+
+/* feature point k in camera coordinates (eq. 5); R = R(q) of the state (read only; not declared
+   const: C99 does not convert double (*)[3] to const double (*)[3]) */
+static void camera_point(const double *v, const double *xs, double R[3][3], int k,
+                         double pc[3]) {
+    const unsigned *f = feat_pos_vr[k];
+    double d[3], pb[3];
     int i;
-    quat_to_R(&xs[HV_S_qw], R);
-    d[0] = P(feat_x) - xs[HV_S_x];
-    d[1] = P(feat_y) - xs[HV_S_y];
-    d[2] = P(feat_z) - xs[HV_S_z];
+    d[0] = v[f[0]] - xs[HV_S_x];
+    d[1] = v[f[1]] - xs[HV_S_y];
+    d[2] = v[f[2]] - xs[HV_S_z];
     for (i = 0; i < 3; i++) { /* p_b = R^T d, then minus the camera position */
         pb[i] = R[0][i] * d[0] + R[1][i] * d[1] + R[2][i] * d[2];
     }
@@ -131,6 +150,18 @@ static void camera_point(const double *v, const double *xs, double pc[3]) {
     pc[2] = P(Rc_13) * pb[0] + P(Rc_23) * pb[1] + P(Rc_33) * pb[2];
 }
 
+/* pixel and depth of a point p_c (eq. 5) into out = (img_u, img_v, depth) */
+static void project(const double *v, const double pc[3], double out[3]) {
+    out[2] = pc[2];
+    if (pc[2] != 0.0) {
+        out[0] = P(a_u) * pc[0] / pc[2] + P(u0);
+        out[1] = P(a_v) * pc[1] / pc[2] + P(v0);
+    } else {
+        out[0] = 0.0;
+        out[1] = 0.0;
+    }
+}
+
 /*
  * visible <=> depth > 0 and 0 <= img_u < W and 0 <= img_v < H. For depth > 0 this is equivalent
  * to the signs of these functions, which are linear in p_c and so continuous in the state (usable
@@ -140,6 +171,7 @@ static void camera_point(const double *v, const double *xs, double pc[3]) {
  *   z2 = (W - u0) p_c,z - a_u p_c,x    (> 0    <=> img_u < W)
  *   z3 = a_v p_c,y + v0 p_c,z          (>= 0   <=> img_v >= 0)
  *   z4 = (H - v0) p_c,z - a_v p_c,y    (> 0    <=> img_v < H)
+ * Each feature point k has these 5, at z[HV_N_EI_PER_FEATURE k ...]; an inactive point's are 0.
  */
 static void indicators_from_pc(const double *v, const double pc[3], double *z) {
     z[0] = pc[2];
@@ -150,21 +182,37 @@ static void indicators_from_pc(const double *v, const double pc[3], double *z) {
 }
 
 void hv_event_indicators(const double *v, const double *xs, double *z) {
-    double pc[3];
-    camera_point(v, xs, pc);
-    indicators_from_pc(v, pc, z);
+    double R[3][3], pc[3];
+    const int n = hv_n_active(v);
+    int k, i;
+    quat_to_R(&xs[HV_S_qw], R);
+    for (k = 0; k < HV_MAX_FEATURES; k++) {
+        double *zk = &z[HV_N_EI_PER_FEATURE * k];
+        if (k < n) {
+            camera_point(v, xs, R, k, pc);
+            indicators_from_pc(v, pc, zk);
+        } else {
+            for (i = 0; i < HV_N_EI_PER_FEATURE; i++) zk[i] = 0.0;
+        }
+    }
 }
 
-int hv_visible(const double *v, const double *xs) {
+void hv_visibility(const double *v, const double *xs, int32_t *vis) {
     double z[HV_N_EVENT_INDICATORS];
+    const int n = hv_n_active(v);
+    int k;
     hv_event_indicators(v, xs, z);
-    return z[0] > 0.0 && z[1] >= 0.0 && z[2] > 0.0 && z[3] >= 0.0 && z[4] > 0.0;
+    for (k = 0; k < HV_MAX_FEATURES; k++) {
+        const double *zk = &z[HV_N_EI_PER_FEATURE * k];
+        vis[k] = k < n && zk[0] > 0.0 && zk[1] >= 0.0 && zk[2] > 0.0 && zk[3] >= 0.0 && zk[4] > 0.0;
+    }
 }
 
 void hv_compute(double *v, const double *xs) {
     static const unsigned state_vr[HV_N_STATES] = HV_STATE_VRS;
-    double dx[HV_N_STATES], e[3], pc[3];
-    int i;
+    double dx[HV_N_STATES], e[3], R[3][3], pc[3], out[3];
+    const int n = hv_n_active(v);
+    int i, k;
 
     for (i = 0; i < HV_N_STATES; i++) v[state_vr[i]] = xs[i];
     hv_quat_to_euler(&xs[HV_S_qw], e);
@@ -172,14 +220,16 @@ void hv_compute(double *v, const double *xs) {
     v[VR_theta] = e[1];
     v[VR_psi] = e[2];
 
-    camera_point(v, xs, pc);
-    v[VR_depth] = pc[2];
-    if (pc[2] != 0.0) {
-        v[VR_img_u] = P(a_u) * pc[0] / pc[2] + P(u0);
-        v[VR_img_v] = P(a_v) * pc[1] / pc[2] + P(v0);
-    } else {
-        v[VR_img_u] = 0.0;
-        v[VR_img_v] = 0.0;
+    /* eq. 5 for every active feature point; the inactive ones output 0 */
+    quat_to_R(&xs[HV_S_qw], R);
+    for (k = 0; k < HV_MAX_FEATURES; k++) {
+        if (k < n) {
+            camera_point(v, xs, R, k, pc);
+            project(v, pc, out);
+        } else {
+            out[0] = out[1] = out[2] = 0.0;
+        }
+        for (i = 0; i < 3; i++) v[feat_out_vr[k][i]] = out[i];
     }
 
     hv_derivatives(v, xs, dx);
@@ -238,6 +288,14 @@ int hv_check_parameters(const double *v, char *msg, size_t n) {
     }
     if (!(P(img_height) > 0.0)) {
         snprintf(msg, n, "img_height = %g: must be > 0", P(img_height));
+        return HV_ERROR;
+    }
+    if (!(P(n_features) >= 1.0 && P(n_features) <= (double)HV_MAX_FEATURES &&
+          P(n_features) == floor(P(n_features)))) {
+        snprintf(msg, n,
+                 "n_features = %g: the number of active feature points must be an integer from 1 "
+                 "to %d (the FMU's fixed maximum)",
+                 P(n_features), HV_MAX_FEATURES);
         return HV_ERROR;
     }
     /* Rc orthonormal: max |Rc^T Rc - I| <= tol, and a proper rotation: |det Rc - 1| <= tol */

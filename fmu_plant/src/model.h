@@ -10,6 +10,7 @@
 #define HV_MODEL_H
 
 #include <stddef.h>
+#include <stdint.h>
 
 #include "variables_gen.h"
 
@@ -35,12 +36,17 @@ void hv_derivatives(const double *v, const double *xs, double *dx);
 /* v[outputs] and v[derivatives] <- functions of xs and the inputs */
 void hv_compute(double *v, const double *xs);
 
-/* event indicators for `visible` (continuous in the state, see model.c); z has
-   HV_N_EVENT_INDICATORS elements */
+/* number of active feature points: n_features, clamped into 1..HV_MAX_FEATURES and truncated
+   (hv_check_parameters rejects any other value at initialisation) */
+int hv_n_active(const double *v);
+
+/* event indicators for `visible`, `visible_2`, ... (continuous in the state, see model.c): z has
+   HV_N_EVENT_INDICATORS elements, HV_N_EI_PER_FEATURE per feature point (0 for inactive ones) */
 void hv_event_indicators(const double *v, const double *xs, double *z);
 
-/* visible (0/1) as a function of the event indicators */
-int hv_visible(const double *v, const double *xs);
+/* vis[k] <- visible (0/1) of feature point k (0-based; HV_MAX_FEATURES entries, 0 for the
+   inactive points) as a function of the event indicators */
+void hv_visibility(const double *v, const double *xs, int32_t *vis);
 
 /* parameter validation: HV_OK, HV_WARNING or HV_ERROR, message names the variable(s) */
 int hv_check_parameters(const double *v, char *msg, size_t n);

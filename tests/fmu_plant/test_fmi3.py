@@ -32,6 +32,7 @@ from fmu_plant import (
     ensure_fmu,
     fmu_file_name,
 )
+from fmu_plant.codegen import N_EVENT_INDICATORS
 from fmu_plant.variables import FMI3_EXTRA_VARIABLES, VARIABLES
 
 from tests.fmu_plant.helpers import REAL_OUT, G, M, P, call_symbol, rejected, wiggle
@@ -108,7 +109,7 @@ def test_model_description_matches_fmi2(fmus: dict[int, str]) -> None:
     assert not any(v.type == "Clock" or v.clocks for v in md3.modelVariables)  # no clocks
     # same ModelStructure (by value reference)
     assert [d.variable.derivative.name for d in md3.derivatives] == list(STATE_NAMES)
-    assert md3.numberOfContinuousStates == 13 and md3.numberOfEventIndicators == 5
+    assert md3.numberOfContinuousStates == 13 and md3.numberOfEventIndicators == N_EVENT_INDICATORS == 40
     assert [u.variable.name for u in md3.eventIndicators] == [v.name for v in FMI3_EXTRA_VARIABLES[1:]]
 
     def deps(md, unknowns):  # noqa: ANN001, ANN202
@@ -583,8 +584,8 @@ def test_state_machine_me(fmu3: str) -> None:
     f, log, vr = _raw3(fmu3, "me")
     try:
         x = (ctypes.c_double * 13)()
-        z = (ctypes.c_double * 5)()
-        assert f.getNumberOfContinuousStates() == 13 and f.getNumberOfEventIndicators() == 5
+        z = (ctypes.c_double * N_EVENT_INDICATORS)()  # 5 per feature point
+        assert f.getNumberOfContinuousStates() == 13 and f.getNumberOfEventIndicators() == N_EVENT_INDICATORS
         assert "illegal call" in rejected(log, f.enterContinuousTimeMode)
         f.enterInitializationMode(startTime=2.0)
         f.exitInitializationMode()  # -> EventMode
@@ -603,7 +604,7 @@ def test_state_machine_me(fmu3: str) -> None:
         x[0] = 20.0
         f.setContinuousStates(x, 13)
         assert f.getFloat64([vr["x"], vr["time"]]) == [20.0, 2.5]
-        f.getEventIndicators(z, 5)
+        f.getEventIndicators(z, N_EVENT_INDICATORS)
         assert list(z) == f.getFloat64([vr[v.name] for v in FMI3_EXTRA_VARIABLES[1:]])
         assert f.completedIntegratorStep() == (False, False)
         assert "nx = 12" in rejected(log, lambda: f.setContinuousStates(x, 12))
@@ -692,4 +693,4 @@ def test_package_api(tmp_path: Path) -> None:
     for bad in (not_an_fmu, tmp_path / "missing.fmu"):
         with pytest.raises(ValueError, match="not an FMU"):
             fmu_plant.fmi_version_of(bad)
-    assert [v.vr for v in FMI3_EXTRA_VARIABLES] == list(range(len(VARIABLES), len(VARIABLES) + 6))
+    assert [v.vr for v in FMI3_EXTRA_VARIABLES] == list(range(len(VARIABLES), len(VARIABLES) + 1 + N_EVENT_INDICATORS))

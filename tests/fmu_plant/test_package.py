@@ -30,7 +30,9 @@ def test_package_api() -> None:
     expected_params = (
         "m g Ixx Iyy Izz l1 l2 l3 c1 c2 a_u a_v u0 v0 img_width img_height "
         + " ".join(f"Rc_{i}{j}" for i in (1, 2, 3) for j in (1, 2, 3))
-        + " tc_x tc_y tc_z feat_x feat_y feat_z x0 y0 z0 vx0 vy0 vz0 phi0 theta0 psi0 p0 q0 r0 h_max"
+        + " tc_x tc_y tc_z feat_x feat_y feat_z n_features "
+        + " ".join(f"feat_{k}_{c}" for k in range(2, 9) for c in "xyz")
+        + " x0 y0 z0 vx0 vy0 vz0 phi0 theta0 psi0 p0 q0 r0 h_max"
     ).split()
     assert list(PARAMETER_DEFAULTS) == expected_params
     # Section IV values
@@ -75,7 +77,7 @@ def test_fmu_contents_and_model_description(fmu: str) -> None:
     for n, start in PARAMETER_DEFAULTS.items():
         assert v[n].causality == "parameter" and v[n].variability == "fixed"
         assert float(v[n].start) == start
-    assert len(md.derivatives) == 13 and md.numberOfEventIndicators == 5
+    assert len(md.derivatives) == 13 and md.numberOfEventIndicators == 40  # 5 per feature point
     assert [d.variable.derivative.name for d in md.derivatives] == list(fmu_plant.STATE_NAMES)
 
 
