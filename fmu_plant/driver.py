@@ -26,7 +26,15 @@ from typing import Literal
 import numpy as np
 
 from .fmi_api import API, FMUError, extract_fmu
-from .variables import INPUT_NAMES, OUTPUT_NAMES, PARAMETER_DEFAULTS, STATE_NAMES
+from .variables import (
+    FEATURE_OUTPUT_NAMES,
+    FEATURE_VISIBLE_NAMES,
+    INPUT_NAMES,
+    MAX_FEATURES,
+    OUTPUT_NAMES,
+    PARAMETER_DEFAULTS,
+    STATE_NAMES,
+)
 
 __all__ = ["Plant", "PlantState", "FMUError"]
 
@@ -262,6 +270,22 @@ class Plant:
         self._z_buf = (c_double * nz)()
         self._nz = c_size_t(nz)
         self._h_max = float(self.params.get("h_max", PARAMETER_DEFAULTS["h_max"]))
+        # feature points: the active count (the FMU refuses a value that is not an integer
+        # 1..MAX_FEATURES at initialisation; the clamp only sizes the buffers until then)
+        nf = self.params.get("n_features", PARAMETER_DEFAULTS.get("n_features", 1.0))
+        nf = min(max(int(nf) if math.isfinite(nf) else 1, 1), MAX_FEATURES)
+        self._n_features = nf
+        feat_real = [n for k in range(nf) for n in FEATURE_OUTPUT_NAMES[k]]
+        feat_bool = list(FEATURE_VISIBLE_NAMES[:nf])
+        self._feat_missing = [n for n in (*feat_real, *feat_bool) if n not in self.vr]
+        if not self._feat_missing:
+            self._feat_vr = (c_uint * (3 * nf))(*(self.vr[n] for n in feat_real))
+            self._feat_buf = np.zeros(3 * nf)
+            self._feat_ptr = self._feat_buf.ctypes.data_as(POINTER(c_double))
+            self._n_feat_real = c_size_t(3 * nf)
+            self._feat_bvr = (c_uint * nf)(*(self.vr[n] for n in feat_bool))
+            self._feat_bbuf = (bool_t * nf)()
+            self._n_feat_bool = c_size_t(nf)
 
     def _initialize(self) -> None:
         fmu, a = self._fmu, self._api
@@ -389,6 +413,44 @@ class Plant:
     def outputs_array(self) -> np.ndarray:
         """The Real outputs (OUTPUT_NAMES without ``visible``, same order) as a new array."""
         return self.output_vector()[:self._n_real].copy()
+
+    @property
+    def n_features(self) -> int:
+        """Number of active feature points (the ``n_features`` parameter, default 1)."""
+        return self._n_features
+
+    def features(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pixels, depths and visibility of the active feature points k = 1..n_features.
+
+        Two calls into the FMU, whatever the number of points: one GetReal (fmi2GetReal /
+        fmi3GetFloat64) for the 3 n Real outputs, one GetBoolean for the n visible flags.
+
+        Returns
+        -------
+        pixels : numpy.ndarray, shape (n_features, 2), float64, px
+            Row k - 1 is point k's ``(img_u, img_v)`` (point 1: ``img_u``, ``img_v``; point
+            k >= 2: ``img_u_k``, ``img_v_k``): the projection of eq. 5, also when not visible
+            (0 if the depth is exactly 0).
+        depth : numpy.ndarray, shape (n_features,), float64, m
+            Depth along the optical axis (``depth``, ``depth_k``); <= 0 behind the camera.
+        visible : numpy.ndarray, shape (n_features,), bool
+            ``visible``, ``visible_k``: depth > 0 and the pixel inside the image.
+
+        New arrays on every call (unlike :meth:`output_vector`). Point 1's values are those of
+        :meth:`outputs` (``img_u``, ``img_v``, ``depth``, ``visible``), bit for bit.
+        """
+        if self._feat_missing:
+            raise FMUError("Plant.features", None, [f"the FMU lacks variables {self._feat_missing}"])
+        self._alive()
+        del self._log[:]
+        status = self._raw_get_real(self._comp, self._feat_vr, self._n_feat_real, self._feat_ptr)
+        if status:
+            self._check(self._api["GetReal"], status)
+        status = self._raw_get_bool(self._comp, self._feat_bvr, self._n_feat_bool, self._feat_bbuf)
+        if status:
+            self._check(self._api["GetBoolean"], status)
+        y = self._feat_buf.reshape(-1, 3)
+        return y[:, :2].copy(), y[:, 2].copy(), np.array([bool(b) for b in self._feat_bbuf])
 
     def _select(self, name: str):
         """Look ``name`` up and load its value reference into the one-element buffer."""
