@@ -138,7 +138,7 @@ def test_every_active_point_is_the_pinhole_projection(fmu_any: str, interface: s
             p.set_inputs(*wiggle(k))
             p.do_step(0.002)
     assert seen[:, 0].sum() >= 3 and seen[:, 1].all()  # visible points, and each point invisible
-    assert seen[:, 0].all() == False  # noqa: E712  (the point behind the camera never is)
+    assert not seen[6, 0]  # the point behind the camera never is
     assert (seen[:4, 0] & seen[:4, 1]).any()  # some point left (or entered) the image
 
 
@@ -254,7 +254,7 @@ def test_simulate_fmu_with_eight_points(fmu_any: str) -> None:
 
     out = [n for names in FEATURE_OUTPUT_NAMES for n in names] + list(FEATURE_VISIBLE_NAMES)
     sv = {"n_features": 8, "u": 4.5 * 9.81, "tau_z": 2.63, "r0": 0.3}
-    kw = dict(stop_time=1.0, output_interval=0.01, start_values=sv, output=out)
+    kw = {"stop_time": 1.0, "output_interval": 0.01, "start_values": sv, "output": out}
     cs = simulate_fmu(fmu_any, fmi_type="CoSimulation", **kw)
     me = simulate_fmu(fmu_any, fmi_type="ModelExchange", relative_tolerance=1e-10, **kw)
     assert (cs["depth_8"] > 0).all() and cs["visible_8"].any()

@@ -43,7 +43,7 @@ def inputs(k: int) -> tuple[float, float, float, float]:
             tz + 0.01 * math.sin(0.5 * t))
 
 
-def record(plant) -> dict:  # noqa: ANN001
+def record(plant) -> dict:
     """Run the reference sequence on an initialised Plant; the names, hash and samples."""
     h = hashlib.sha256()
     samples = []
