@@ -21,6 +21,7 @@ import numpy as np
 from controller import make_controller
 from controller.types import MEASUREMENT_LAYOUT, Command, Measurement
 from fmu_plant import FMUError, Plant, ensure_fmu, fmi_version_of
+from run_core.plots import write_points_figure
 from run_core.results import STATE_COLUMNS, RunRecorder
 
 #: Attitude beyond which a run is declared diverged (rad): the backstepping needs |phi|, |theta| < pi/2.
@@ -160,6 +161,57 @@ class PixelNoise:
             z[12:14] += self._rng.normal(0.0, self.sigma, 2)
 
 
+class PointsTrack:
+    """The image of several feature points over a run (variant "partitioned").
+
+    Keeps every ``every``-th step's pixels for ``points.npy`` (steps, n, 2; px; NaN where a point
+    is out of view) and fig_points_image.png, and the RMS image error over the points.
+
+    Parameters
+    ----------
+    points_d : ndarray, shape (n, 2)
+        The desired image, px.
+    goal : (x, y, z, psi) or None
+        The goal pose, NED m and rad, the final pose error is measured against.
+    every : int
+        Steps between two kept images (10 = 50 Hz at 2 ms).
+    """
+
+    def __init__(self, points_d: np.ndarray, goal=None, every: int = 10):
+        self.points_d = np.asarray(points_d, float)
+        self.goal = goal
+        self.every = every
+        self.kept: list[np.ndarray] = []
+        #: the last recorded (x, y, z, psi), NED m and rad (the loop sets it)
+        self.pose: tuple | None = None
+
+    def add(self, k: int, pixels: np.ndarray, visible: np.ndarray) -> float:
+        """Account step k; returns the RMS image error over the points, px (NaN if one is out of view)."""
+        if k % self.every == 0:
+            self.kept.append(np.where(visible[:, None], pixels, np.nan))
+        if not visible.all():
+            return math.nan
+        return math.sqrt(float(np.mean(np.sum((pixels - self.points_d) ** 2, axis=1))))
+
+    def write(self, out_dir: Path, plots: bool) -> None:
+        """points.npy, and with ``plots`` fig_points_image.png."""
+        a = np.array(self.kept) if self.kept else np.empty((0, len(self.points_d), 2))
+        np.save(out_dir / "points.npy", a)
+        if plots and len(a):
+            write_points_figure(a, self.points_d, out_dir)
+
+    def summary(self) -> dict:
+        """summary.json entries: n_points, desired_points_px, goal_pose and final_pose_error
+        ([dx, dy, dz] m NED, dpsi rad, last pose minus goal)."""
+        out = {"n_points": len(self.points_d), "desired_points_px": self.points_d.tolist()}
+        if self.goal is not None:
+            out["goal_pose"] = list(self.goal)
+            if self.pose is not None:
+                d = [float(a - b) for a, b in zip(self.pose, self.goal)]
+                out["final_pose_error"] = {"position_m": d[:3], "yaw_rad": d[3]}
+        return out
+
+
 def command_problem(cmd: Command) -> str | None:
     """Return why a command must not be applied (non-finite values), or None."""
     tau = cmd.tau
@@ -203,6 +255,7 @@ def run_direct(scenario, out_dir: str | Path, progress=None, *, fmu_path: str | 
     delay_steps = int(round(scenario.input_delay_s / h))
     pending: collections.deque = collections.deque()
     view = ViewWatch(scenario.max_out_of_view_s, h)
+    points = PointsTrack(scenario.targets.points_d, scenario.goal) if hasattr(ctrl, "step_points") else None
     failure: BaseException | None = None
     try:
         with Plant(fmu, scenario.plant_params) as plant:
@@ -215,18 +268,26 @@ def run_direct(scenario, out_dir: str | Path, progress=None, *, fmu_path: str | 
                 y = plant.output_vector()
                 y.take(i_meas, out=z)
                 y.take(i_state, out=state)
-                bad = packed_divergence_reason(z) or view.update(t, z[14] >= 0.5)
+                err_pts = None
+                if points is None:
+                    bad = packed_divergence_reason(z) or view.update(t, z[14] >= 0.5)
+                else:
+                    px, _, vis = plant.features()
+                    err_pts = points.add(k, px, vis)
+                    bad = packed_divergence_reason(z) or view.update(t, bool(vis.all()))
                 cmd = applied = None
                 if bad is None:
                     noise.apply_packed(z)
-                    cmd = ctrl.step_packed(t, z)
+                    cmd = ctrl.step_packed(t, z) if points is None else ctrl.step_points(t, z, px, vis)
                     bad = command_problem(cmd)
                 if bad is None:
                     if not pending:
                         pending.extend([cmd] * delay_steps)
                     pending.append(cmd)
                     applied = pending.popleft()
-                err = rec.record_state(t, state, applied, ctrl.trace() if cmd is not None else None)
+                err = rec.record_state(t, state, applied, ctrl.trace() if cmd is not None else None, err_pts)
+                if points is not None:
+                    points.pose = (state[0], state[1], state[2], state[8])
                 if progress is not None and k % every == 0:
                     progress(t, err)
                 if bad:
@@ -247,9 +308,11 @@ def run_direct(scenario, out_dir: str | Path, progress=None, *, fmu_path: str | 
         reason = "interrupted" if isinstance(exc, KeyboardInterrupt) else f"internal error: {exc!r}"
     finally:
         rec.close()
+        if points is not None:
+            points.write(Path(out_dir), plots)
     extra = {"transport": "direct", "input_delay_s": delay_steps * h, "pixel_noise_px": noise.sigma, "wall_time_s": time.perf_counter() - wall0,
              "scenario": scenario.name, "controller_variant": scenario.controller_cfg.variant,
-             "fmi_version": fmi_version, **view.summary()}
+             "fmi_version": fmi_version, **view.summary(), **(points.summary() if points is not None else {})}
     summary = rec.finish(diverged, reason, extra, plots=plots)
     if failure is not None:
         raise failure

@@ -90,3 +90,37 @@ def write_figures(rows: np.ndarray, columns: tuple[str, ...], targets, out_dir: 
     ax.set_title("Fig. 3b: an estimated projection error (eq. 35)")
     save(fig, "fig3b_projection_error.png")
     return paths
+
+
+def write_points_figure(points: np.ndarray, points_d: np.ndarray, out_dir: Path) -> Path:
+    """fig_points_image.png: each feature point's path in the image (several points).
+
+    Parameters
+    ----------
+    points : ndarray, shape (m, n, 2)
+        Pixels of the n points at m instants, px (NaN while out of view).
+    points_d : ndarray, shape (n, 2)
+        The desired image, px.
+    out_dir : Path
+        Destination folder.
+    """
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 5.5))
+    for k in range(points.shape[1]):
+        line, = ax.plot(points[:, k, 0], points[:, k, 1], lw=1.0, label=f"point {k + 1}")
+        ax.plot(points[0, k, 0], points[0, k, 1], "o", color=line.get_color(), ms=4)
+        ax.plot(*points_d[k], "x", color=line.get_color(), ms=9, mew=2)
+    ax.invert_yaxis()                    # image v grows downwards
+    ax.set_xlabel("u [px]")
+    ax.set_ylabel("v [px]")
+    ax.set_title("Feature points in the image (o start, x desired)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend(fontsize=8)
+    p = out_dir / "fig_points_image.png"
+    fig.tight_layout()
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return p

@@ -166,8 +166,12 @@ class RunRecorder:
         (NaN if not visible)."""
         return self.record_state(t, [outputs[c] for c in STATE_COLUMNS], command, diag)
 
-    def record_state(self, t: float, state, command: Command | None, diag: dict | tuple | None) -> float:
-        """``record`` with the plant outputs as a sequence in STATE_COLUMNS order (16,)."""
+    def record_state(self, t: float, state, command: Command | None, diag: dict | tuple | None,
+                     image_error: float | None = None) -> float:
+        """``record`` with the plant outputs as a sequence in STATE_COLUMNS order (16,).
+
+        ``image_error`` (px) replaces |y - y_d| of the one feature as the row's image_error_px
+        (several points: their RMS error, NaN while one is out of view)."""
         row = self._block[self._in_block]
         row[0] = t
         row[1:17] = state
@@ -177,8 +181,11 @@ class RunRecorder:
             row[17] = command.u
             row[18:21] = command.tau
         row[22:26] = diag_row(diag)
-        err = (math.hypot(row[_I_IMG_U] - self._yd[0], row[_I_IMG_V] - self._yd[1])
-               if row[_I_VISIBLE] > 0.5 else math.nan)
+        if image_error is not None:
+            err = image_error
+        else:
+            err = (math.hypot(row[_I_IMG_U] - self._yd[0], row[_I_IMG_V] - self._yd[1])
+                   if row[_I_VISIBLE] > 0.5 else math.nan)
         row[21] = err
         dz = abs(row[_I_Z] - self.targets.z_bar)
         self._in_block += 1

@@ -2,8 +2,9 @@
 
 A scenario file has the sections ``[run]`` (duration_s, period_s), ``[plant]`` (FMU parameter
 overrides by modelDescription name), ``[targets]`` (z_bar m NED, psi_bar rad, y_d px),
-``[controller]`` (variant, mode and gains), ``[estimator]`` / ``[robust]`` (the options of
-controller.config.EstimatorOptions / RobustOptions, by field name) and ``[estimate]`` (how the
+``[controller]`` (variant, mode and gains), ``[estimator]`` / ``[robust]`` / ``[partitioned]`` (the
+options of controller.config.EstimatorOptions / RobustOptions / PartitionedOptions, by field name)
+and ``[estimate]`` (how the
 initial estimate theta0 is built from the true camera: error, magnitude, seed). See
 ``scenarios/paper.toml``.
 
@@ -24,6 +25,7 @@ from controller import (
     ControllerConfig,
     EstimatorOptions,
     Gains,
+    PartitionedOptions,
     RobustOptions,
     Targets,
     VehicleModel,
@@ -31,6 +33,7 @@ from controller import (
 from controller.backstepping import euler_to_R
 from controller.scenario_camera import Camera, initial_theta
 from fmu_plant import PARAMETER_DEFAULTS
+from fmu_plant.variables import FEATURE_POSITION_NAMES
 from run_core import results
 from run_core.schema import problems_text, scenario_problems
 from run_core.userfiles import read_user_file
@@ -59,7 +62,8 @@ class Scenario:
     control periods; 0 = none), for delay-margin checks; pixel_noise_px, pixel_noise_seed :
     Gaussian noise on the measured pixel (std, px; direct transport), 0 = none;
     max_out_of_view_s : how long the feature may stay out of view without a break before the
-    run is called lost, s (run_core.direct.ViewWatch).
+    run is called lost, s (run_core.direct.ViewWatch); goal : (x, y, z, psi) NED m, rad, the
+    pose whose image the variant "partitioned" servoes to, or None.
     """
 
     name: str
@@ -74,6 +78,7 @@ class Scenario:
     pixel_noise_px: float = 0.0
     pixel_noise_seed: int = 0
     max_out_of_view_s: float = DEFAULT_MAX_OUT_OF_VIEW_S
+    goal: tuple[float, float, float, float] | None = None
 
 
 def scenario_names() -> list[str]:
@@ -123,6 +128,34 @@ def camera_from_params(params: dict[str, float] | None = None) -> Camera:
                   feature=np.array([p["feat_x"], p["feat_y"], p["feat_z"]]))
 
 
+def feature_points(params: dict[str, float]) -> np.ndarray:
+    """NED positions (n_features, 3), m, of the FMU's active feature points (parameters
+    feat_x/y/z and feat_k_x/y/z, docs/fmu.md "Several feature points")."""
+    p = {**PARAMETER_DEFAULTS, **params}
+    n = int(p.get("n_features", 1))
+    return np.array([[p[name] for name in FEATURE_POSITION_NAMES[k]] for k in range(n)])
+
+
+def goal_image(camera: Camera, points: np.ndarray, goal, image_size: tuple[float, float],
+               source: str = "") -> np.ndarray:
+    """The desired image (n, 2), px: the points seen by the true camera from the level goal pose
+    ``goal`` = [x, y, z, psi] (NED m, rad), as a picture taken there ("teach by showing"; the
+    controller gets the pixels, never the camera). Raises ScenarioError when a point would be
+    behind the camera or outside the ``image_size`` = (width, height) px image from there."""
+    x, y, z, psi = (float(v) for v in goal)
+    R, xi, N = euler_to_R(0.0, 0.0, psi), np.array([x, y, z]), camera.N()
+    pixels = []
+    for k, pt in enumerate(points, start=1):
+        h = N @ np.append(R.T @ (pt - xi), 1.0)
+        u, v = h[:2] / h[2] if h[2] > 0 else (math.nan, math.nan)
+        if not (0 <= u < image_size[0] and 0 <= v < image_size[1]):
+            where = f"{source}: " if source else ""
+            raise ScenarioError(f"{where}targets.goal: feature point {k} is not in the image from the goal "
+                                f"pose {list(goal)} (pixel {u:.1f}, {v:.1f}); move the goal or the points")
+        pixels.append((u, v))
+    return np.array(pixels)
+
+
 def _gains(values: dict) -> Gains:
     kw = {}
     for k, v in values.items():
@@ -148,16 +181,21 @@ def build_scenario(doc: dict, source: str = "") -> Scenario:
     plant = dict(PARAMETER_DEFAULTS)
     plant.update({k: float(v) for k, v in doc.get("plant", {}).items()})
     tg = doc.get("targets", {})
+    camera = camera_from_params(plant)
     targets = Targets(z_bar=float(tg.get("z_bar", plant["z0"])), psi_bar=float(tg.get("psi_bar", 0.0)),
                       y_d=np.asarray(tg.get("y_d", (plant["u0"], plant["v0"])), float))
+    if "goal" in tg:
+        points_d = goal_image(camera, feature_points(plant), tg["goal"],
+                              (plant["img_width"], plant["img_height"]), source)
+        targets = dataclasses.replace(targets, points_d=points_d, y_d=points_d.mean(axis=0))
     ctl = dict(doc.get("controller", {}))
     variant = ctl.pop("variant", "paper")
     mode = ctl.pop("mode", "torque")
     estimator = EstimatorOptions(**doc.get("estimator", {}))
     robust = RobustOptions(**doc.get("robust", {}))
+    partitioned = PartitionedOptions(**doc.get("partitioned", {}))
     vehicle = VehicleModel(m=plant["m"], g=plant["g"], I=np.diag([plant["Ixx"], plant["Iyy"], plant["Izz"]]),
                            l1=plant["l1"], l2=plant["l2"], l3=plant["l3"], c1=plant["c1"], c2=plant["c2"])
-    camera = camera_from_params(plant)
     est = doc.get("estimate", {})
     theta0 = initial_theta(estimate_camera(camera, est), kind=est.get("error", "true"),
                            frac=float(est.get("magnitude", 0.3)), seed=est.get("seed"),
@@ -165,7 +203,7 @@ def build_scenario(doc: dict, source: str = "") -> Scenario:
     cfg = ControllerConfig(variant=variant, mode=mode, theta0=theta0,
                            true_camera=camera if variant == "ibvs-calibrated" else None,
                            vehicle=vehicle, targets=targets, gains=_gains(ctl),
-                           estimator=estimator, robust=robust)
+                           estimator=estimator, robust=robust, partitioned=partitioned)
     period = float(run.get("period_s", 0.002))
     duration = float(run.get("duration_s", 60.0))
     delay = float(run.get("input_delay_s", 0.0))
@@ -175,7 +213,8 @@ def build_scenario(doc: dict, source: str = "") -> Scenario:
                     period_s=period, duration_s=duration, camera=camera, source=source,
                     input_delay_s=delay, pixel_noise_px=noise,
                     pixel_noise_seed=int(run.get("pixel_noise_seed", 0)),
-                    max_out_of_view_s=float(run.get("max_out_of_view_s", DEFAULT_MAX_OUT_OF_VIEW_S)))
+                    max_out_of_view_s=float(run.get("max_out_of_view_s", DEFAULT_MAX_OUT_OF_VIEW_S)),
+                    goal=tuple(float(v) for v in tg["goal"]) if "goal" in tg else None)
 
 
 def read_document(path: str | Path) -> dict:

@@ -82,10 +82,11 @@ SCENARIO_SCHEMA: dict = {
             "z_bar": NUMBER,
             "psi_bar": {"type": "number", "minimum": -math.pi, "maximum": math.pi},
             "y_d": {"type": "array", "items": NUMBER, "minItems": 2, "maxItems": 2},
-        }, "set points: height (NED z, m), yaw (rad), desired pixel [u, v]"),
+            "goal": {"type": "array", "items": NUMBER, "minItems": 4, "maxItems": 4},
+        }, "set points: height (NED z, m), yaw (rad), desired pixel [u, v]; goal [x, y, z, psi] "
+           "(NED m, rad; variant partitioned): the pose whose image of the points is the target"),
         "controller": _table({
-            # "partitioned" needs the FMU's several points in the run loops: not a scenario variant yet
-            "variant": {"enum": [v for v in VARIANTS if v != "partitioned"]},
+            "variant": {"enum": list(VARIANTS)},
             "mode": {"enum": ["torque", "rate"]},
             "K1": GAIN_MATRIX, "K2": GAIN_MATRIX, "K5": GAIN_MATRIX,
             "K1_rate": GAIN_MATRIX, "K2_rate": GAIN_MATRIX,
@@ -109,6 +110,10 @@ SCENARIO_SCHEMA: dict = {
             "learn_jacobian": {"type": "boolean"}, "jacobian_window_s": POSITIVE,
             "jacobian_forget_s": POSITIVE, "jacobian_p0": POSITIVE, "jacobian_min_move_m": NON_NEGATIVE,
         }, "controller.config.RobustOptions"),
+        "partitioned": _table({
+            "k_psi": NON_NEGATIVE, "k_z": NON_NEGATIVE, "yaw_rate_max": POSITIVE,
+            "climb_rate_max": POSITIVE, "height_hat_m": POSITIVE,
+        }, "controller.config.PartitionedOptions (variant partitioned)"),
         "estimate": _table({
             "error": {"enum": list(ESTIMATE_KINDS)},
             "magnitude": {"type": "number", "minimum": 0, "exclusiveMaximum": 1},
@@ -252,6 +257,19 @@ def scenario_problems(doc: Any) -> list[str]:
         if not (0 <= u < w and 0 <= v < h):
             problems.append(f"targets.y_d: [{u:g}, {v:g}] is outside the {w:g} x {h:g} px image "
                             f"(need 0 <= u < img_width and 0 <= v < img_height)")
+    variant = sec("controller").get("variant", "paper")
+    n_features = plant.get("n_features", 1)
+    if ok("controller.variant", "plant.n_features", "targets.goal"):
+        if variant == "partitioned":
+            if not (isinstance(n_features, (int, float)) and n_features >= 2):
+                problems.append(f"plant.n_features: the variant partitioned needs at least 2 feature "
+                                f"points (n_features = {n_features!r})")
+            if "goal" not in targets:
+                problems.append("targets.goal: the variant partitioned needs the goal pose [x, y, z, psi] "
+                                "(NED m, rad) whose image of the points it servoes to")
+        elif "goal" in targets:
+            problems.append(f"targets.goal: only the variant partitioned servoes to a goal pose "
+                            f"(variant = {variant!r} uses y_d, z_bar, psi_bar)")
     return problems
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from campaign.spec import CampaignError, build_campaign
-from controller.config import EstimatorOptions, Gains, RobustOptions
+from controller.config import EstimatorOptions, Gains, PartitionedOptions, RobustOptions
 from fmu_plant import PARAMETER_DEFAULTS
 from hil.config import Fault, HilConfig
 from run_core.scenario import ScenarioError, build_scenario, load_scenario, read_document
@@ -147,6 +147,7 @@ def test_the_schema_names_exactly_the_dataclass_fields():
     props = SCENARIO_SCHEMA["properties"]
     assert set(props["estimator"]["properties"]) == {f.name for f in dataclasses.fields(EstimatorOptions)}
     assert set(props["robust"]["properties"]) == {f.name for f in dataclasses.fields(RobustOptions)}
+    assert set(props["partitioned"]["properties"]) == {f.name for f in dataclasses.fields(PartitionedOptions)}
     assert set(props["controller"]["properties"]) == {f.name for f in dataclasses.fields(Gains)} | {"variant", "mode"}
     assert set(props["plant"]["properties"]) == set(PARAMETER_DEFAULTS)
 

@@ -1,0 +1,66 @@
+"""Several feature points end to end in the direct loop (scenario "partitioned", issue 18)."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from run_core.direct import run_direct
+from run_core.scenario import ScenarioError, build_scenario, load_scenario, read_document, resolve_path
+
+
+def doc(**changes):
+    d = read_document(resolve_path("partitioned"))
+    for section, values in changes.items():
+        d.setdefault(section, {}).update(values)
+    return d
+
+
+def test_the_goal_image_is_the_points_seen_from_the_goal():
+    sc = load_scenario("partitioned")
+    pts = sc.targets.points_d
+    assert pts.shape == (4, 2) and sc.goal == (16.0, -52.0, -50.0, 0.1)
+    np.testing.assert_allclose(sc.targets.y_d, pts.mean(axis=0))
+    assert sc.controller_cfg.targets.z_bar == -55.0          # the start; the image moves it
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"plant": {"n_features": 1}}, "at least 2 feature points"),
+    ({"controller": {"variant": "robust"}}, "only the variant partitioned"),
+    ({"targets": {"goal": [16.0, -52.0, -50.0, 2.5]}}, "not in the image from the goal"),
+])
+def test_bad_partitioned_scenarios_are_refused_with_the_reason(changes, message):
+    d = doc(**changes)
+    with pytest.raises(ScenarioError, match=message):
+        build_scenario(d, "partitioned.toml")
+
+
+def test_no_goal_is_refused():
+    d = doc()
+    del d["targets"]["goal"]
+    with pytest.raises(ScenarioError, match="needs the goal pose"):
+        build_scenario(d, "partitioned.toml")
+
+
+def test_partitioned_converges_to_the_goal_known_only_by_its_image(tmp_path):
+    """From the paper's start, a +-30 % (random) camera estimate: the four points' RMS error
+    falls below 1 px (it starts at 100 px), yaw and height follow the image to the goal."""
+    s = run_direct(load_scenario("partitioned", duration_s=36.0), tmp_path, plots=True)
+    assert s["reason"] == "completed" and not s["diverged"]
+    assert s["final_image_error_px"] < 1.0 and s["time_to_1px_s"] < 36.0
+    err = s["final_pose_error"]
+    assert np.max(np.abs(err["position_m"])) < 0.1 and abs(err["yaw_rad"]) < 1e-3
+    pts = np.load(tmp_path / "points.npy")
+    assert pts.shape == (36 * 50 + 1, 4, 2)
+    first_rms = np.sqrt(np.mean(np.sum((pts[0] - s["desired_points_px"]) ** 2, axis=1)))
+    assert first_rms > 90.0
+    assert (tmp_path / "fig_points_image.png").stat().st_size > 10_000
+    assert json.loads((tmp_path / "summary.json").read_text())["n_points"] == 4
+
+
+def test_mavlink_transports_refuse_the_variant_for_now(tmp_path):
+    from mavlink_bridge.cosim import run_cosim
+
+    with pytest.raises(ScenarioError, match="--transport direct only"):
+        run_cosim(load_scenario("partitioned", duration_s=1.0), tmp_path, transport="memory")
