@@ -16,7 +16,10 @@ from .config import (
     VehicleModel,
 )
 from .paper import PaperController
-from .partitioned import PartitionedController
+from .partitioned import CalibratedPointsController, PartitionedController
+
+#: the variants that are given the true camera (the baselines)
+CALIBRATED = ("ibvs-calibrated", "ibvs-calibrated-points")
 from .robust import RobustController
 from .types import Command, Measurement
 
@@ -27,17 +30,19 @@ __all__ = ["make_controller", "ControllerConfig", "EstimatorOptions", "Gains", "
 def make_controller(cfg: ControllerConfig):
     """Build the controller of ``cfg.variant``.
 
-    Only "ibvs-calibrated" may be given ``cfg.true_camera``; for every other variant it is
+    Only the CALIBRATED baselines may be given ``cfg.true_camera``; for every other variant it is
     refused (ValueError), so those controllers can only ever see theta0.
     """
     if cfg.variant not in VARIANTS:
         raise ValueError(f"unknown variant {cfg.variant!r}; expected one of {VARIANTS}")
     if cfg.mode not in ("torque", "rate"):
         raise ValueError(f"unknown mode {cfg.mode!r}")
-    if cfg.variant != "ibvs-calibrated" and cfg.true_camera is not None:
+    if cfg.variant not in CALIBRATED and cfg.true_camera is not None:
         raise ValueError(f"variant {cfg.variant!r} must not be given the true camera")
     if cfg.variant == "robust":
         return RobustController(cfg)
     if cfg.variant == "partitioned":
         return PartitionedController(cfg)
+    if cfg.variant == "ibvs-calibrated-points":
+        return CalibratedPointsController(cfg)
     return PaperController(cfg)

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-VARIANTS = ("paper", "paper-noadapt", "ibvs-calibrated", "robust", "partitioned")
+VARIANTS = ("paper", "paper-noadapt", "ibvs-calibrated", "robust", "partitioned", "ibvs-calibrated-points")
 
 
 def _diag(*v):
@@ -186,8 +186,9 @@ class ControllerConfig:
     variant : one of VARIANTS.
     theta0 : (38,) or (39,) initial estimate theta_hat(0) (the scenario builds it; see
         scenario_camera.initial_theta).  Ignored by "ibvs-calibrated".
-    true_camera : scenario_camera.Camera, ONLY for "ibvs-calibrated" (make_controller refuses it
-        for every other variant, so no other controller can see the true camera).
+    true_camera : scenario_camera.Camera, ONLY for "ibvs-calibrated" and "ibvs-calibrated-points"
+        (make_controller refuses it for every other variant, so no other controller can see the
+        true camera).
     mode : "torque" (paper: u'' and tau) | "rate" (body-rate set point + thrust for autopilots).
     """
 

@@ -44,8 +44,9 @@ import numpy as np
 
 from . import camera_model as cm
 from .backstepping import euler_to_R
+from .multipoint import ibvs_vehicle_command
 from .paper import P_PSI_BAR, P_YD_U, P_YD_V, P_Z_BAR
-from .robust import RobustController
+from .robust import Q_EXTERNAL, R_EXT_E, R_EXT_N, RobustController
 from .types import Command
 
 
@@ -200,7 +201,8 @@ class PartitionedController:
         """N3-hat (3, 3): the first three columns of the estimated projection matrix."""
         return cm.split(cm.to39(self.inner.theta))[1][:, :3]
 
-    def step_points(self, t: float, z: np.ndarray, pixels: np.ndarray, visible: np.ndarray) -> Command:
+    def step_points(self, t: float, z: np.ndarray, pixels: np.ndarray, depth: np.ndarray,
+                    visible: np.ndarray) -> Command:
         """One control period.
 
         Parameters
@@ -212,6 +214,8 @@ class PartitionedController:
             replaced by the centroid (not modified in place).
         pixels : ndarray, shape (n, 2)
             Every point's pixel, px, in the order of ``targets.points_d``.
+        depth : ndarray, shape (n,)
+            Their depths, m: not used (uncalibrated), taken for the common interface.
         visible : ndarray of bool, shape (n,)
         """
         op = self.cfg.partitioned
@@ -248,4 +252,73 @@ class PartitionedController:
         out.update(z_bar=self.z_bar, psi_bar=self.psi_bar)
         if self.fit is not None:
             out.update(scale=self.fit[0], yaw_error=self.fit[1], translation=self.fit[2].copy())
+        return out
+
+
+class CalibratedPointsController:
+    """Variant "ibvs-calibrated-points": the classical calibrated IBVS baseline for several points.
+
+    The stacked interaction matrix with the true intrinsics, mount and each point's true depth
+    (controller/multipoint.py, 4 degrees of freedom): (v_NED, psi') = -lambda J4^+ (s - s*).
+    The robust variant's chain tracks it: its horizontal velocity reference is v_N, v_E (bounded
+    by v_max, through its third-order filter), its height and yaw targets move at v_D and psi'
+    (bounded by the PartitionedOptions rate bounds). While a point is out of view it holds.
+
+    Parameters
+    ----------
+    cfg : controller.ControllerConfig
+        ``true_camera`` (scenario_camera.Camera, required), ``targets.points_d`` (n, 2) px,
+        ``robust.k_img`` (lambda, 1/s), ``partitioned`` (the rate bounds).
+    """
+
+    def __init__(self, cfg):
+        pts = cfg.targets.points_d
+        if pts is None or len(pts) < 2:
+            raise ValueError("variant 'ibvs-calibrated-points' needs targets.points_d with at least 2 points")
+        if cfg.true_camera is None:
+            raise ValueError("variant 'ibvs-calibrated-points' needs the true camera")
+        self.cfg = cfg
+        self.points_d = np.asarray(pts, float)
+        self.cam = cfg.true_camera
+        self.inner = RobustController(cfg)
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to t = 0."""
+        self.inner.reset()
+        self.inner._rprm[Q_EXTERNAL] = 1.0
+        self.t_prev: float | None = None
+
+    z_bar = PartitionedController.z_bar
+    psi_bar = PartitionedController.psi_bar
+    trace = PartitionedController.trace
+
+    def step_points(self, t: float, z: np.ndarray, pixels: np.ndarray, depth: np.ndarray,
+                    visible: np.ndarray) -> Command:
+        """One control period (arguments as PartitionedController.step_points; ``depth`` (n,) m
+        is used: the calibrated law needs each point's depth)."""
+        op, cam = self.cfg.partitioned, self.cam
+        dt = 0.0 if self.t_prev is None else t - self.t_prev
+        self.t_prev = t
+        zc = np.array(z, float)
+        rs, prm = self.inner._rs, self.inner._prm
+        if bool(np.all(visible)):
+            R = euler_to_R(z[6], z[7], z[8])
+            v, w = ibvs_vehicle_command(pixels, self.points_d, depth, cam.a_u, cam.a_v, cam.u0, cam.v0,
+                                        cam.Rc, cam.tc, R, self.cfg.robust.k_img, dof=4)
+            rs[R_EXT_N], rs[R_EXT_E] = v[0], v[1]
+            prm[P_Z_BAR] += min(max(v[2], -op.climb_rate_max), op.climb_rate_max) * dt
+            prm[P_PSI_BAR] += min(max(w[2], -op.yaw_rate_max), op.yaw_rate_max) * dt
+            zc[12:14] = np.mean(pixels, axis=0)
+            zc[14] = 1.0
+        else:
+            rs[R_EXT_N] = rs[R_EXT_E] = 0.0
+            zc[12] = zc[13] = math.nan
+            zc[14] = 0.0
+        return self.inner.step_packed(t, zc)
+
+    def diagnostics(self) -> dict:
+        """The inner chain's diagnostics plus the moving targets."""
+        out = self.inner.diagnostics()
+        out.update(z_bar=self.z_bar, psi_bar=self.psi_bar)
         return out

@@ -69,10 +69,13 @@ R_J = 9                       # rs[R_J:R_J + 8] = [B | C]
 R_P = R_J + 8                 # rs[R_P:R_P + 16] = P
 R_W_T, R_W_Y0, R_W_Y1, R_W_PHI0, R_W_PHI1, R_W_TILT0, R_W_TILT1, R_N_UPDATES = range(R_P + 16, R_P + 24)
 R_B00, R_B01, R_B10, R_B11 = R_J, R_J + 1, R_J + 4, R_J + 5
-N_RS = R_N_UPDATES + 1
+# ... and an external horizontal velocity reference (NED north, east; m/s) used instead of the
+# image law's when Q_EXTERNAL is set (the several-point laws of controller/partitioned.py).
+R_EXT_N, R_EXT_E = R_N_UPDATES + 1, R_N_UPDATES + 2
+N_RS = R_EXT_E + 1
 # Its parameters, ``RobustController._rprm`` (RobustOptions; TRACKS = derotate and track_s > 0).
 (Q_K_IMG, Q_V_MAX, Q_FILTER_W, Q_DEROTATE, Q_TI, Q_TRACK_S, Q_GATE, Q_TRACKS, Q_LEARN, Q_WINDOW,
- Q_FORGET, Q_P0, Q_PHI_MIN) = range(13)
+ Q_FORGET, Q_P0, Q_PHI_MIN, Q_EXTERNAL) = range(14)
 # Its extra outputs: the virtual pixel y_v (px) and the velocity reference r (NED, m/s).
 O_YV_U, O_YV_V, O_R_N, O_R_E, O_R_D = range(N_OUT, N_OUT + 5)
 
@@ -121,8 +124,17 @@ def _inv3(M):
 def reference(theta, R, xi, y, euler, yd0, yd1, rs, rprm):
     """Velocity reference r (3-tuple, NED, m/s) and the virtual pixel y_v (2-tuple, px) of the
     module docstring; records the virtual image error in rs.  With learn_jacobian the error is
-    taken on y_v - C (tilt - tilt_ref), C the learned residual of the de-rotation (learn_jacobian)."""
+    taken on y_v - C (tilt - tilt_ref), C the learned residual of the de-rotation (learn_jacobian).
+    With Q_EXTERNAL set, r is the external reference rs[R_EXT_N], rs[R_EXT_E] (bounded by v_max)
+    and y_v the measured pixel."""
     psi = euler[2]
+    if rprm[Q_EXTERNAL] != 0.0:
+        r0, r1 = rs[R_EXT_N], rs[R_EXT_E]
+        spd = math.hypot(r0, r1)
+        if spd > rprm[Q_V_MAX]:
+            r0, r1 = r0 * rprm[Q_V_MAX] / spd, r1 * rprm[Q_V_MAX] / spd
+        rs[R_E_U] = rs[R_E_V] = rs[R_E_INTEGRATES] = 0.0
+        return (r0, r1, 0.0), (y[0], y[1])
     N = theta[27:].reshape(3, 4)
     N3 = np.ascontiguousarray(N[:, :3])
     cp, sp = math.cos(psi), math.sin(psi)
@@ -267,7 +279,7 @@ class RobustController(PaperController):
         self._rprm = np.array([ro.k_img, ro.v_max, ro.filter_w, ro.derotate, ro.image_integral_s,
                                ro.derotate_track_s, ro.bias_gate_px, cfg_tracks(cfg),
                                ro.learn_jacobian, ro.jacobian_window_s, ro.jacobian_forget_s,
-                               ro.jacobian_p0, ro.jacobian_min_move_m], float)
+                               ro.jacobian_p0, ro.jacobian_min_move_m, 0.0], float)
 
     def reset(self):
         super().reset()

@@ -391,9 +391,10 @@ class PlantNode:
         computes step k + 1 (once the state of k + 1 is out and IBVS_DIAGNOSTICS of k has arrived),
         so recording overlaps the other process.
         """
-        if scenario.controller_cfg.variant == "partitioned":
-            raise ScenarioError("controller.variant 'partitioned' (several feature points) runs with "
-                                "--transport direct only: the MAVLink loop carries one point so far")
+        if scenario.controller_cfg.targets.points_d is not None:
+            raise ScenarioError(f"controller.variant {scenario.controller_cfg.variant!r} (several feature "
+                                f"points) runs with --transport direct only: the MAVLink loop carries one "
+                                f"point so far")
         for name in ("input_delay_s", "pixel_noise_px"):
             if getattr(scenario, name, 0.0):
                 raise ScenarioError(f"run.{name} is implemented by the direct transport only "

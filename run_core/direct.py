@@ -272,13 +272,13 @@ def run_direct(scenario, out_dir: str | Path, progress=None, *, fmu_path: str | 
                 if points is None:
                     bad = packed_divergence_reason(z) or view.update(t, z[14] >= 0.5)
                 else:
-                    px, _, vis = plant.features()
+                    px, depth, vis = plant.features()
                     err_pts = points.add(k, px, vis)
                     bad = packed_divergence_reason(z) or view.update(t, bool(vis.all()))
                 cmd = applied = None
                 if bad is None:
                     noise.apply_packed(z)
-                    cmd = ctrl.step_packed(t, z) if points is None else ctrl.step_points(t, z, px, vis)
+                    cmd = ctrl.step_packed(t, z) if points is None else ctrl.step_points(t, z, px, depth, vis)
                     bad = command_problem(cmd)
                 if bad is None:
                     if not pending:

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from controller import (
+    CALIBRATED,
     ControllerConfig,
     EstimatorOptions,
     Gains,
@@ -201,7 +202,7 @@ def build_scenario(doc: dict, source: str = "") -> Scenario:
                            frac=float(est.get("magnitude", 0.3)), seed=est.get("seed"),
                            n_params=estimator.n_params)
     cfg = ControllerConfig(variant=variant, mode=mode, theta0=theta0,
-                           true_camera=camera if variant == "ibvs-calibrated" else None,
+                           true_camera=camera if variant in CALIBRATED else None,
                            vehicle=vehicle, targets=targets, gains=_gains(ctl),
                            estimator=estimator, robust=robust, partitioned=partitioned)
     period = float(run.get("period_s", 0.002))

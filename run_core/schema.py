@@ -84,7 +84,7 @@ SCENARIO_SCHEMA: dict = {
             "y_d": {"type": "array", "items": NUMBER, "minItems": 2, "maxItems": 2},
             "goal": {"type": "array", "items": NUMBER, "minItems": 4, "maxItems": 4},
         }, "set points: height (NED z, m), yaw (rad), desired pixel [u, v]; goal [x, y, z, psi] "
-           "(NED m, rad; variant partitioned): the pose whose image of the points is the target"),
+           "(NED m, rad; the several-point variants): the pose whose image of the points is the target"),
         "controller": _table({
             "variant": {"enum": list(VARIANTS)},
             "mode": {"enum": ["torque", "rate"]},
@@ -113,7 +113,7 @@ SCENARIO_SCHEMA: dict = {
         "partitioned": _table({
             "k_psi": NON_NEGATIVE, "k_z": NON_NEGATIVE, "yaw_rate_max": POSITIVE,
             "climb_rate_max": POSITIVE, "height_hat_m": POSITIVE,
-        }, "controller.config.PartitionedOptions (variant partitioned)"),
+        }, "controller.config.PartitionedOptions (the several-point variants)"),
         "estimate": _table({
             "error": {"enum": list(ESTIMATE_KINDS)},
             "magnitude": {"type": "number", "minimum": 0, "exclusiveMaximum": 1},
@@ -260,15 +260,15 @@ def scenario_problems(doc: Any) -> list[str]:
     variant = sec("controller").get("variant", "paper")
     n_features = plant.get("n_features", 1)
     if ok("controller.variant", "plant.n_features", "targets.goal"):
-        if variant == "partitioned":
+        if variant in ("partitioned", "ibvs-calibrated-points"):
             if not (isinstance(n_features, (int, float)) and n_features >= 2):
-                problems.append(f"plant.n_features: the variant partitioned needs at least 2 feature "
+                problems.append(f"plant.n_features: the variant {variant} needs at least 2 feature "
                                 f"points (n_features = {n_features!r})")
             if "goal" not in targets:
-                problems.append("targets.goal: the variant partitioned needs the goal pose [x, y, z, psi] "
+                problems.append(f"targets.goal: the variant {variant} needs the goal pose [x, y, z, psi] "
                                 "(NED m, rad) whose image of the points it servoes to")
         elif "goal" in targets:
-            problems.append(f"targets.goal: only the variant partitioned servoes to a goal pose "
+            problems.append(f"targets.goal: only the several-point variants servo to a goal pose "
                             f"(variant = {variant!r} uses y_d, z_bar, psi_bar)")
     return problems
 

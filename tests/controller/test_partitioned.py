@@ -140,7 +140,7 @@ def test_partitioned_converges_in_closed_loop_from_a_30_percent_estimate():
             p.output_vector().take(idx, out=z)
             px = pixels(euler_to_R(z[6], z[7], z[8]), z[0:3])
             visible = np.all((px >= 0) & (px < (768, 576)), axis=1)
-            cmd = ctrl.step_points(k * h, z, px, visible)
+            cmd = ctrl.step_points(k * h, z, px, None, visible)
             p.set_inputs(cmd.u, *cmd.tau)
             p.do_step(h)
     rms = float(np.sqrt(np.mean(np.sum((px - yd) ** 2, axis=1))))

@@ -27,7 +27,7 @@ def test_the_goal_image_is_the_points_seen_from_the_goal():
 
 @pytest.mark.parametrize("changes, message", [
     ({"plant": {"n_features": 1}}, "at least 2 feature points"),
-    ({"controller": {"variant": "robust"}}, "only the variant partitioned"),
+    ({"controller": {"variant": "robust"}}, "only the several-point variants"),
     ({"targets": {"goal": [16.0, -52.0, -50.0, 2.5]}}, "not in the image from the goal"),
 ])
 def test_bad_partitioned_scenarios_are_refused_with_the_reason(changes, message):
@@ -64,3 +64,16 @@ def test_mavlink_transports_refuse_the_variant_for_now(tmp_path):
 
     with pytest.raises(ScenarioError, match="--transport direct only"):
         run_cosim(load_scenario("partitioned", duration_s=1.0), tmp_path, transport="memory")
+
+
+def test_the_calibrated_baseline_converges_faster_and_closer(tmp_path):
+    """ibvs-calibrated-points (stacked interaction matrix, true camera and depths) on the same
+    scenario: below 1 px sooner than the uncalibrated partitioned law (28.2 s; 23.5 s here), 0.33 px
+    at 30 s (0.0013 px and 2e-6 m at 60 s)."""
+    d = doc(controller={"variant": "ibvs-calibrated-points"}, run={"duration_s": 30.0})
+    sc = build_scenario(d, "partitioned.toml")
+    assert sc.controller_cfg.true_camera is not None
+    s = run_direct(sc, tmp_path, plots=False)
+    assert s["reason"] == "completed"
+    assert s["final_image_error_px"] < 0.6 and s["time_to_1px_s"] < 26.0
+    assert np.max(np.abs(s["final_pose_error"]["position_m"])) < 0.05
