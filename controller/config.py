@@ -98,6 +98,25 @@ class EstimatorOptions:
         | "sliding" (the latest n_images, same period).
     integrator : "implicit" (the stiff e_j term sum W^T K5 W theta integrated implicitly;
         explicit Euler of the rest) | "euler" (explicit Euler of all of eq. 37).
+    learning : "none" (default: eq. 37 as above, the paper) | "structured" | "ls".  Not "none":
+        a learning estimator replaces eq. 37 (also inside the robust variant, where it needs
+        ``RobustOptions.adapt = False``): every ``learn_period`` s with the feature in view the
+        regressor W_j (eq. 35, (2, 39)) of the measurement is added to a batch least-squares
+        problem sum_j |W_j theta|^2 / learn_sigma^2 + |theta - theta0|^2 over a Gaussian prior
+        (std learn_prior_rel * (|theta0_i| + floor_rel * rms of its block)), solved by
+        ``learn_iters`` Gauss-Newton steps per sample (controller/estimator.py, Learner), and
+        theta-hat follows the solution with time constant ``learn_tau_s``.  "structured" solves
+        for N (n33 fixed) and the feature x (14 unknowns) with theta = the products of eq. 7;
+        "ls" for the 38 entries of theta directly (the linear problem of eq. 35: from level
+        flight nearly rank-deficient, kept for comparison).  The U1 / U2 terms of eqs. 31-32
+        are off with it (kappa = 0, as the paper's U1 underflows anyway).
+    learn_period : s, one regressor sample every learn_period s (10 Hz by default).
+    learn_sigma : px m, standard deviation of e_j = cz y - N p (depth times pixel noise; the
+        FMU's pixel is exact, so small: 1 px m trusts the data far more than the prior).
+    learn_prior_rel : relative standard deviation of the prior at theta0 (0.3: "30 % off").
+    learn_iters : Gauss-Newton iterations per sample (each with step halving).
+    learn_tau_s : s, time constant with which theta-hat follows the least-squares solution
+        (0: it jumps to it at each sample).
     """
 
     n_params: int = 38
@@ -111,6 +130,12 @@ class EstimatorOptions:
     n_images: int = 19
     image_period: float = 0.5
     integrator: str = "implicit"
+    learning: str = "none"
+    learn_period: float = 0.1
+    learn_sigma: float = 1.0
+    learn_prior_rel: float = 0.3
+    learn_iters: int = 2
+    learn_tau_s: float = 1.0
 
 
 @dataclass

@@ -147,3 +147,196 @@ def lambda_inverse(opts, theta0: np.ndarray) -> np.ndarray:
         rms = math.sqrt(float(theta0 @ theta0) / theta0.size)
         return opts.gamma * (theta0 ** 2 + (opts.floor_rel * rms) ** 2)
     raise ValueError(f"unknown lambda_mode {opts.lambda_mode!r}")
+
+
+# --------------------------------------------------------------------------- learning estimator
+#
+# EstimatorOptions.learning (docs/controller.md, "The learning estimator"): a batch least-squares
+# solution of the stacked projection errors e_j = W_j theta39 = 0 over *all* regressor samples
+# (one every learn_period s while the feature is in view), with a Gaussian prior at theta0, kept
+# as a square-root information matrix R (39x39, R^T R = sum_j W_j^T W_j / sigma^2) so that the
+# cost is evaluated without the cancellation of theta^T H theta (|theta| ~ 1e5).
+#
+#   "ls"            the 38 (39) entries of theta free: the linear problem of eq. 35.  From
+#                   level, height- and yaw-holding flight R^T is ~constant, so of the nine
+#                   products n_kj x_l of row k only ~4 combinations are excited: measured 25 of
+#                   38 scaled eigenvalues of H below 1e-12 of the largest after 60 s.
+#   "structured"    theta39 = theta(phi) with phi = (N (12, n33 fixed), x (3)): the products of
+#                   eq. 7 are products (n_kj x_l), which the linear parameterisation forgets.
+#                   14 unknowns, bilinear; Gauss-Newton with step halving on
+#                   |R theta(phi)|^2 + |phi - phi0|^2_{P0^-1}.  The attitude changes of the
+#                   manoeuvre itself (a few degrees of tilt) make them observable.
+
+PHI_N33 = 10                                    # index of n33 in phi = [N row-major (12), x (3)]
+
+
+@njit
+def structured_theta(phi):
+    """theta39 (39,) of phi (15,) = [N (3x4 row-major), x (3,) NED m]: eq. 7 plus n33."""
+    out = np.empty(39)
+    for k in range(3):
+        for j in range(3):
+            for l in range(3):
+                out[9 * k + 3 * j + l] = phi[4 * k + j] * phi[12 + l]
+    for i in range(12):
+        out[27 + i] = phi[i]
+    return out
+
+
+@njit
+def structured_jacobian(phi):
+    """d theta39 / d phi, (39, 15), of ``structured_theta``."""
+    J = np.zeros((39, 15))
+    for k in range(3):
+        for j in range(3):
+            for l in range(3):
+                J[9 * k + 3 * j + l, 4 * k + j] = phi[12 + l]
+                J[9 * k + 3 * j + l, 12 + l] = phi[4 * k + j]
+    for i in range(12):
+        J[27 + i, i] = 1.0
+    return J
+
+
+def structured_from_theta(theta39: np.ndarray) -> np.ndarray:
+    """phi (15,) nearest to theta39 (39,): N read off, x the least-squares fit of the 27
+    products Q[k, j, :] = n_kj x (m).  theta39 need not be structured (theta0 of a per-component
+    error is not)."""
+    theta39 = np.asarray(theta39, float)
+    N = theta39[27:].reshape(3, 4)
+    Q = theta39[:27].reshape(3, 3, 3)
+    n3 = N[:, :3]
+    x = np.einsum("kj,kjl->l", n3, Q) / float(np.sum(n3 ** 2))
+    return np.concatenate([N.ravel(), x])
+
+
+@njit
+def information_update(Rinfo, W, inv_sigma):
+    """Square-root information update: R <- the R of QR([R; W / sigma]).  Rinfo (39, 39) upper
+    triangular, in place; W (m, 39) regressor rows (px m per unit theta); inv_sigma 1/(px m)."""
+    n = Rinfo.shape[0]
+    M = np.empty((n + W.shape[0], n))
+    M[:n] = Rinfo
+    M[n:] = W * inv_sigma
+    _, r = np.linalg.qr(M)
+    Rinfo[:, :] = r[:n]
+
+
+@njit
+def _learn_theta(phi, structured):
+    return structured_theta(phi) if structured else phi
+
+
+@njit
+def learn_cost(phi, phi0, p0inv, Rinfo, structured):
+    """|R theta(phi)|^2 + sum p0inv (phi - phi0)^2 (dimensionless)."""
+    r = Rinfo @ _learn_theta(phi, structured)
+    d = phi - phi0
+    return r @ r + np.sum(p0inv * d * d)
+
+
+@njit
+def learn_solve(phi, phi0, p0inv, Rinfo, free, structured, iters):
+    """Gauss-Newton iterations (exact Newton for "ls") on ``learn_cost`` over the entries ``free``
+    of phi, in place, each step halved (up to 10 times) until the cost does not increase; the
+    normal equations are Jacobi-scaled by the prior's standard deviations.  Returns the cost.
+
+    phi, phi0, p0inv : (p,) with p = 15 (structured) or 39; Rinfo (39, 39); free : int indices.
+    """
+    nf = free.size
+    cost = learn_cost(phi, phi0, p0inv, Rinfo, structured)
+    for _ in range(iters):
+        th = _learn_theta(phi, structured)
+        if structured:
+            J = np.ascontiguousarray(structured_jacobian(phi)[:, free])
+        else:
+            J = np.zeros((39, nf))
+            for c in range(nf):
+                J[free[c], c] = 1.0
+        RJ = Rinfo @ J
+        r = Rinfo @ th
+        s = np.empty(nf)
+        for c in range(nf):
+            s[c] = 1.0 / math.sqrt(p0inv[free[c]])       # prior standard deviation
+        RJs = RJ * s                                      # columns scaled
+        A = RJs.T @ RJs
+        g = RJs.T @ r
+        for c in range(nf):
+            A[c, c] += 1.0                                # p0inv * s^2 = 1
+            g[c] += s[c] * p0inv[free[c]] * (phi[free[c]] - phi0[free[c]])
+        step = np.linalg.solve(A, -g) * s
+        a = 1.0
+        accepted = False
+        for _ in range(11):
+            trial = phi.copy()
+            for c in range(nf):
+                trial[free[c]] += a * step[c]
+            ct = learn_cost(trial, phi0, p0inv, Rinfo, structured)
+            if ct <= cost:
+                phi[:] = trial
+                cost = ct
+                accepted = True
+                break
+            a *= 0.5
+        if not accepted:
+            break
+    return cost
+
+
+class Learner:
+    """The learning estimator (EstimatorOptions.learning; module notes above).
+
+    theta0_39 : (39,) the initial estimate (its n33 is kept fixed: 1 in the paper's 38-parameter
+    mode).  ``sample`` adds the regressor of one measurement and re-solves; ``target`` is the
+    least-squares theta39 that theta-hat is pulled to (PaperController: first-order, time
+    constant learn_tau_s).
+    """
+
+    def __init__(self, opts, theta0_39: np.ndarray):
+        if opts.learning not in ("ls", "structured"):
+            raise ValueError(f"unknown learning {opts.learning!r}")
+        self.structured = opts.learning == "structured"
+        self.period, self.iters = float(opts.learn_period), int(opts.learn_iters)
+        self.inv_sigma = 1.0 / float(opts.learn_sigma)
+        self.rel = float(opts.learn_prior_rel)
+        self.theta0 = np.asarray(theta0_39, float).copy()
+        if self.structured:
+            self.phi0 = structured_from_theta(self.theta0)
+            free = [i for i in range(15) if i != PHI_N33]
+            blocks = (slice(0, 12), slice(12, 15))        # floors per block: N (px), x (m)
+        else:
+            self.phi0 = self.theta0.copy()
+            free = [i for i in range(39) if i != cm.I_N33]
+            blocks = (slice(0, 27), slice(27, 39))        # products, N
+        sd = np.empty_like(self.phi0)
+        for b in blocks:
+            v = self.phi0[b]
+            sd[b] = self.rel * (np.abs(v) + opts.floor_rel * math.sqrt(float(v @ v) / v.size))
+        self.p0inv = 1.0 / sd ** 2
+        self.free = np.array(free, dtype=np.int64)
+        self.reset()
+
+    def reset(self):
+        self.Rinfo = np.zeros((39, 39))
+        self.phi = self.phi0.copy()
+        self.t_next: float | None = None
+        self.n_samples = 0
+        self.cost = 0.0
+
+    def due(self, t: float) -> bool:
+        """Whether a sample is due at t (one every ``period`` s from the first call)."""
+        return self.t_next is None or t + 1e-9 >= self.t_next
+
+    def sample(self, t: float, R, xi, y) -> None:
+        """Add W(R, xi, y) (eq. 35) and re-solve (``iters`` Gauss-Newton steps)."""
+        self.t_next = (t if self.t_next is None else self.t_next) + self.period
+        while self.t_next <= t + 1e-9:
+            self.t_next += self.period
+        information_update(self.Rinfo, cm.W_matrix(R, xi, y), self.inv_sigma)
+        self.cost = learn_solve(self.phi, self.phi0, self.p0inv, self.Rinfo, self.free,
+                                self.structured, self.iters)
+        self.n_samples += 1
+
+    @property
+    def target(self) -> np.ndarray:
+        """theta39 (39,) of the current solution."""
+        return structured_theta(self.phi) if self.structured else self.phi.copy()

@@ -214,6 +214,12 @@ class PaperController:
             if np.asarray(cfg.theta0).size != eo.n_params:
                 raise ValueError(f"theta0 has {np.asarray(cfg.theta0).size} entries but "
                                  f"estimator.n_params = {eo.n_params}")
+        # the learning estimator (EstimatorOptions.learning) replaces eq. 37 in "paper" and
+        # "robust"; the kernel then runs with adapt off and theta-hat is set by ``_learn``
+        self._learner = None
+        if eo.learning != "none" and cfg.variant in ("paper", "robust"):
+            self._learner = est.Learner(eo, theta0_39)
+            adapt = False
         if eo.u2 not in ("none", "det_barrier"):
             raise ValueError(f"unknown u2 {eo.u2!r}")
         self.n_params = np.asarray(cfg.theta0).size if cfg.theta0 is not None else 38
@@ -255,6 +261,8 @@ class PaperController:
         self._out = np.full(N_OUT, math.nan)
         self._W0 = np.zeros((2, 39))
         self.store.reset()
+        if self._learner is not None:
+            self._learner.reset()
         th = self.theta[self._free]
         self._out[O_TH_NORM], self._out[O_E_NORM] = math.sqrt(th @ th), 0.0
         self._args = None               # the kernel's arguments after (t, z), built on first use
@@ -290,6 +298,16 @@ class PaperController:
                 self._out[O_E_NORM] = self.store.e_norm(self.theta)
                 self._out[O_E1_U], self._out[O_E1_V] = e1
 
+    def _learn(self, t: float, z) -> None:
+        """The learning estimator (EstimatorOptions.learning): add the measurement at t to the
+        least-squares problem and move theta-hat (in place: the kernel holds the array) towards
+        its solution, theta += (1 - exp(-learn_period / learn_tau_s)) (theta_LS - theta)."""
+        lr = self._learner
+        lr.sample(t, euler_to_R(z[6], z[7], z[8]), z[0:3].copy(), z[12:14].copy())
+        tau = self.cfg.estimator.learn_tau_s
+        a = 1.0 if tau <= 0.0 else -math.expm1(-lr.period / tau)
+        self.theta += a * (lr.target - self.theta)
+
     def _kernel_args(self) -> tuple:
         """The kernel's arguments after (t, z): the state and parameter arrays (updated in place)."""
         return (self._st, self._prm, self._KK, self._I, self._Pinv, self.theta, self._rhs,
@@ -306,6 +324,8 @@ class PaperController:
             self._args = self._kernel_args()
         self._kernel(float(t), z, *self._args)
         self._store_image(t, z)
+        if self._learner is not None and z[14] >= 0.5 and self._learner.due(t):
+            self._learn(t, z)
         o = self._out
         return Command(u=float(o[O_U]), tau=o[O_TAU_X:O_TAU_Z + 1].copy(),
                        rates_sp=o[O_WD_P:O_WD_R + 1].copy())
@@ -334,7 +354,8 @@ class PaperController:
         """State for logging.
 
         Keys: theta_hat (n_params,), theta_hat_norm, e_norm (|stacked e_j|, eq. 35, px m),
-        e1 (2,) e_j of the first stored image or None, n_images, u N, du N/s, ddu N/s^2, and
+        e1 (2,) e_j of the first stored image or None, n_images, u N, du N/s, ddu N/s^2,
+        with the learning estimator learn_samples and learn_cost (its least-squares cost), and
         after the first step image_error_px, delta1, delta2_norm .. delta4_norm, eps3 rad,
         eps4 rad/s, kappa, U1, U2.
         """
@@ -343,6 +364,8 @@ class PaperController:
                    e_norm=self.store.e_norm(self.theta), n_images=len(self.store.Ws),
                    e1=(self.store.Ws[0] @ self.theta if self.store.Ws else None),
                    u=float(self.u), du=float(self.du), ddu=float(self.ddu))
+        if self._learner is not None:
+            out.update(learn_samples=self._learner.n_samples, learn_cost=float(self._learner.cost))
         if self.t_prev is not None:
             o = self._out
             out.update(image_error_px=math.hypot(o[O_DY_U], o[O_DY_V]), delta1=float(o[O_D1]),

@@ -260,6 +260,8 @@ class RobustController(PaperController):
     def __init__(self, cfg):
         super().__init__(cfg)
         ro = cfg.robust
+        if ro.adapt and self._learner is not None:
+            raise ValueError("robust.adapt and estimator.learning are two estimators: choose one")
         self.adapt = bool(ro.adapt)
         if self.adapt:
             self._set_Linv(est.lambda_inverse(replace(cfg.estimator, lambda_mode="per_parameter"),

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from controller import camera_model as cm
 from controller import make_controller
 from controller.types import MEASUREMENT_LAYOUT, Command, Measurement
 from fmu_plant import FMUError, Plant, ensure_fmu, fmi_version_of
@@ -160,6 +161,22 @@ class PixelNoise:
             z[12:14] += self._rng.normal(0.0, self.sigma, 2)
 
 
+def estimate_quality(theta_hat, camera) -> dict:
+    """How far an estimate theta-hat is from the scenario's TRUE camera (the scenario's side: the
+    controller never sees this): ``angle_deg`` between theta-hat and theta_true over the 38
+    estimated entries, up to scale (the issue's metric), and ``rel_error`` |theta-hat -
+    theta_true| / |theta_true| (n33 = 1 fixed, so the scale counts).
+
+    theta_hat : (38,) or (39,); camera : controller.scenario_camera.Camera.
+    """
+    tt = cm.theta_from_N(camera.N(True), camera.feature)[cm.FREE38]
+    th = cm.to39(theta_hat)
+    th = (th / th[cm.I_N33])[cm.FREE38]
+    c = abs(float(th @ tt)) / (float(np.linalg.norm(th)) * float(np.linalg.norm(tt)))
+    return {"angle_deg": math.degrees(math.acos(min(1.0, c))),
+            "rel_error": float(np.linalg.norm(th - tt) / np.linalg.norm(tt))}
+
+
 def command_problem(cmd: Command) -> str | None:
     """Return why a command must not be applied (non-finite values), or None."""
     tau = cmd.tau
@@ -197,6 +214,7 @@ def run_direct(scenario, out_dir: str | Path, progress=None, *, fmu_path: str | 
     rec = RunRecorder(out_dir, scenario.targets, trajectory=trajectory)
     noise = PixelNoise(scenario.pixel_noise_px, scenario.pixel_noise_seed)
     ctrl = make_controller(scenario.controller_cfg)
+    q0 = estimate_quality(ctrl.theta, scenario.camera)
     diverged, reason = False, "completed"
     wall0 = time.perf_counter()
     every = steps_per_second(h)
@@ -250,6 +268,9 @@ def run_direct(scenario, out_dir: str | Path, progress=None, *, fmu_path: str | 
     extra = {"transport": "direct", "input_delay_s": delay_steps * h, "pixel_noise_px": noise.sigma, "wall_time_s": time.perf_counter() - wall0,
              "scenario": scenario.name, "controller_variant": scenario.controller_cfg.variant,
              "fmi_version": fmi_version, **view.summary()}
+    q1 = estimate_quality(ctrl.theta, scenario.camera)
+    extra.update(theta_angle_start_deg=q0["angle_deg"], theta_angle_end_deg=q1["angle_deg"],
+                 theta_rel_error_start=q0["rel_error"], theta_rel_error_end=q1["rel_error"])
     summary = rec.finish(diverged, reason, extra, plots=plots)
     if failure is not None:
         raise failure

@@ -100,6 +100,10 @@ SCENARIO_SCHEMA: dict = {
             "n_images": {"type": "integer", "minimum": 1},
             "image_period": POSITIVE,
             "integrator": {"enum": ["implicit", "euler"]},
+            "learning": {"enum": ["none", "structured", "ls"]},
+            "learn_period": POSITIVE, "learn_sigma": POSITIVE, "learn_prior_rel": POSITIVE,
+            "learn_iters": {"type": "integer", "minimum": 1, "maximum": 50},
+            "learn_tau_s": NON_NEGATIVE,
         }, "controller.config.EstimatorOptions"),
         "robust": _table({
             "k_img": NON_NEGATIVE, "v_max": POSITIVE, "filter_w": POSITIVE,
