@@ -115,6 +115,15 @@ class EstimatorOptions:
         FMU's pixel is exact, so small: 1 px m trusts the data far more than the prior).
     learn_prior_rel : relative standard deviation of the prior at theta0 (0.3: "30 % off").
     learn_iters : Gauss-Newton iterations per sample (each with step halving).
+    learn_max_step : trust region of one iteration, in prior standard deviations (the norm of
+        the step divided by the prior's std): without it the first, poorly informed samples can
+        throw the bilinear "structured" problem into a wrong basin (measured on synthetic
+        fixed-height samples: 57.6 deg, feature at the vehicle's height); inf = plain Gauss-Newton.
+    learn_restart_s : s, every learn_restart_s the problem is also solved afresh from theta0
+        (``learn_restart_iters`` iterations, same trust region) with all the samples so far, and
+        that solution replaces the running one when its cost is lower (0 = never): the running
+        solution, two iterations per sample, can drift into a wrong basin (measured at +-50 %
+        per-component errors: 3 of 10 draws end at 63-76 deg without it).
     learn_tau_s : s, time constant with which theta-hat follows the least-squares solution
         (0: it jumps to it at each sample).
     """
@@ -135,6 +144,9 @@ class EstimatorOptions:
     learn_sigma: float = 1.0
     learn_prior_rel: float = 0.3
     learn_iters: int = 2
+    learn_max_step: float = 0.5
+    learn_restart_s: float = 1.0
+    learn_restart_iters: int = 30
     learn_tau_s: float = 1.0
 
 

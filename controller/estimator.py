@@ -235,12 +235,16 @@ def learn_cost(phi, phi0, p0inv, Rinfo, structured):
 
 
 @njit
-def learn_solve(phi, phi0, p0inv, Rinfo, free, structured, iters):
+def learn_solve(phi, phi0, p0inv, Rinfo, free, structured, iters, max_step):
     """Gauss-Newton iterations (exact Newton for "ls") on ``learn_cost`` over the entries ``free``
-    of phi, in place, each step halved (up to 10 times) until the cost does not increase; the
-    normal equations are Jacobi-scaled by the prior's standard deviations.  Returns the cost.
+    of phi, in place; the normal equations are Jacobi-scaled by the prior's standard deviations
+    s, a step is shortened to at most ``max_step`` in that scale (|step / s| <= max_step: a trust
+    region, so that the first, poorly informed samples cannot throw the bilinear problem into a
+    wrong basin) and then halved (up to 10 times) until the cost does not increase.  Returns the
+    cost.
 
-    phi, phi0, p0inv : (p,) with p = 15 (structured) or 39; Rinfo (39, 39); free : int indices.
+    phi, phi0, p0inv : (p,) with p = 15 (structured) or 39; Rinfo (39, 39); free : int indices;
+    max_step : prior standard deviations per iteration (inf = plain Gauss-Newton).
     """
     nf = free.size
     cost = learn_cost(phi, phi0, p0inv, Rinfo, structured)
@@ -263,7 +267,11 @@ def learn_solve(phi, phi0, p0inv, Rinfo, free, structured, iters):
         for c in range(nf):
             A[c, c] += 1.0                                # p0inv * s^2 = 1
             g[c] += s[c] * p0inv[free[c]] * (phi[free[c]] - phi0[free[c]])
-        step = np.linalg.solve(A, -g) * s
+        step = np.linalg.solve(A, -g)
+        norm = math.sqrt(step @ step)
+        if norm > max_step:
+            step = step * (max_step / norm)
+        step = step * s
         a = 1.0
         accepted = False
         for _ in range(11):
@@ -296,6 +304,9 @@ class Learner:
             raise ValueError(f"unknown learning {opts.learning!r}")
         self.structured = opts.learning == "structured"
         self.period, self.iters = float(opts.learn_period), int(opts.learn_iters)
+        self.max_step = float(opts.learn_max_step)
+        self.restart_every = max(1, int(round(opts.learn_restart_s / self.period))) if opts.learn_restart_s > 0 else 0
+        self.restart_iters = int(opts.learn_restart_iters)
         self.inv_sigma = 1.0 / float(opts.learn_sigma)
         self.rel = float(opts.learn_prior_rel)
         self.theta0 = np.asarray(theta0_39, float).copy()
@@ -307,19 +318,27 @@ class Learner:
             self.phi0 = self.theta0.copy()
             free = [i for i in range(39) if i != cm.I_N33]
             blocks = (slice(0, 27), slice(27, 39))        # products, N
-        sd = np.empty_like(self.phi0)
-        for b in blocks:
-            v = self.phi0[b]
-            sd[b] = self.rel * (np.abs(v) + opts.floor_rel * math.sqrt(float(v @ v) / v.size))
-        self.p0inv = 1.0 / sd ** 2
+        self.p0inv = self._prior(self.phi0, blocks, opts.floor_rel)
         self.free = np.array(free, dtype=np.int64)
+        # the linear problem's prior, for the restarts of the structured one
+        self.p0inv_lin = self._prior(self.theta0, (slice(0, 27), slice(27, 39)), opts.floor_rel)
+        self.free_lin = np.array([i for i in range(39) if i != cm.I_N33], dtype=np.int64)
         self.reset()
+
+    def _prior(self, v0, blocks, floor_rel):
+        """1 / std^2 of the prior at v0: std = rel (|v0_i| + floor_rel * rms of v0's block)."""
+        sd = np.empty_like(v0)
+        for b in blocks:
+            v = v0[b]
+            sd[b] = self.rel * (np.abs(v) + floor_rel * math.sqrt(float(v @ v) / v.size))
+        return 1.0 / sd ** 2
 
     def reset(self):
         self.Rinfo = np.zeros((39, 39))
         self.phi = self.phi0.copy()
         self.t_next: float | None = None
         self.n_samples = 0
+        self.n_restarts_taken = 0
         self.cost = 0.0
 
     def due(self, t: float) -> bool:
@@ -327,14 +346,34 @@ class Learner:
         return self.t_next is None or t + 1e-9 >= self.t_next
 
     def sample(self, t: float, R, xi, y) -> None:
-        """Add W(R, xi, y) (eq. 35) and re-solve (``iters`` Gauss-Newton steps)."""
+        """Add W(R, xi, y) (eq. 35) and re-solve: ``iters`` Gauss-Newton steps from the current
+        solution and, every ``restart_every`` samples, a restart with all the information so
+        far: "structured" from the structured fit (``structured_from_theta``) of the *linear*
+        problem's solution (convex, so no basin to miss; its angle stays ~20 deg but its fit lies
+        in the right basin), then ``restart_iters`` steps; "ls" from theta0.  The lower cost
+        wins.  (The running solution alone drifts into a wrong basin of the bilinear problem:
+        measured at +-50 %, 3 of 10 draws ended at 63-76 deg; restarting from phi0 instead
+        still left 1 of them there.)"""
         self.t_next = (t if self.t_next is None else self.t_next) + self.period
         while self.t_next <= t + 1e-9:
             self.t_next += self.period
         information_update(self.Rinfo, cm.W_matrix(R, xi, y), self.inv_sigma)
         self.cost = learn_solve(self.phi, self.phi0, self.p0inv, self.Rinfo, self.free,
-                                self.structured, self.iters)
+                                self.structured, self.iters, self.max_step)
         self.n_samples += 1
+        if self.restart_every and self.n_samples % self.restart_every == 0:
+            phi = self.phi0.copy()
+            if self.structured:
+                th = self.theta0.copy()
+                learn_solve(th, self.theta0, self.p0inv_lin, self.Rinfo, self.free_lin, False, 2,
+                            math.inf)
+                phi = structured_from_theta(th)
+                phi[PHI_N33] = self.phi0[PHI_N33]
+            cost = learn_solve(phi, self.phi0, self.p0inv, self.Rinfo, self.free, self.structured,
+                               self.restart_iters, self.max_step)
+            if cost < self.cost:
+                self.phi, self.cost = phi, cost
+                self.n_restarts_taken += 1
 
     @property
     def target(self) -> np.ndarray:

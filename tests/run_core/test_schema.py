@@ -93,7 +93,7 @@ def test_all_problems_come_in_one_message():
 
 
 def test_the_shipped_scenarios_pass_and_integers_are_numbers():
-    for name in ("paper", "paper-true", "robust", "robust-autopilot", "hil"):
+    for name in ("paper", "paper-true", "robust", "robust-autopilot", "hil", "paper-learning", "robust-learning"):
         load_scenario(name)
     s = build_scenario({"plant": {"m": 5}, "run": {"duration_s": 1}})      # ints are numbers
     assert s.plant_params["m"] == 5.0 and isinstance(s.plant_params["m"], float) and s.duration_s == 1.0
