@@ -114,6 +114,9 @@ class EstimatorOptions:
     learn_sigma : px m, standard deviation of e_j = cz y - N p (depth times pixel noise; the
         FMU's pixel is exact, so small: 1 px m trusts the data far more than the prior).
     learn_prior_rel : relative standard deviation of the prior at theta0 (0.3: "30 % off").
+    learn_average : the sample's regressor is the mean W_j of every measurement since the last
+        sample (as exact as one W_j, since each e_k(theta_true) = 0, and it averages the pixel
+        noise over learn_period / period measurements); False: the W_j of the sampling instant.
     learn_iters : Gauss-Newton iterations per sample (each with step halving).
     learn_max_step : trust region of one iteration, in prior standard deviations (the norm of
         the step divided by the prior's std): without it the first, poorly informed samples can
@@ -143,6 +146,7 @@ class EstimatorOptions:
     learn_period: float = 0.1
     learn_sigma: float = 1.0
     learn_prior_rel: float = 0.3
+    learn_average: bool = True
     learn_iters: int = 2
     learn_max_step: float = 0.5
     learn_restart_s: float = 1.0

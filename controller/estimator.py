@@ -222,6 +222,26 @@ def information_update(Rinfo, W, inv_sigma):
 
 
 @njit
+def w_accumulate(Wsum, R, xi, y):
+    """Wsum (2, 39) += W(R, xi, y) of eq. 35 (camera_model.W_matrix), in place."""
+    Rt_xi0 = R[0, 0] * xi[0] + R[1, 0] * xi[1] + R[2, 0] * xi[2]
+    Rt_xi1 = R[0, 1] * xi[0] + R[1, 1] * xi[1] + R[2, 1] * xi[2]
+    Rt_xi2 = R[0, 2] * xi[0] + R[1, 2] * xi[1] + R[2, 2] * xi[2]
+    for i in range(2):
+        for k in range(3):
+            ck = (-1.0 if k == i else 0.0) + (y[i] if k == 2 else 0.0)
+            if ck == 0.0:
+                continue
+            for j in range(3):
+                for l in range(3):
+                    Wsum[i, 9 * k + 3 * j + l] += ck * R[l, j]
+            Wsum[i, 27 + 4 * k] -= ck * Rt_xi0
+            Wsum[i, 28 + 4 * k] -= ck * Rt_xi1
+            Wsum[i, 29 + 4 * k] -= ck * Rt_xi2
+            Wsum[i, 30 + 4 * k] += ck
+
+
+@njit
 def _learn_theta(phi, structured):
     return structured_theta(phi) if structured else phi
 
@@ -304,6 +324,7 @@ class Learner:
             raise ValueError(f"unknown learning {opts.learning!r}")
         self.structured = opts.learning == "structured"
         self.period, self.iters = float(opts.learn_period), int(opts.learn_iters)
+        self.average = bool(opts.learn_average)
         self.max_step = float(opts.learn_max_step)
         self.restart_every = max(1, int(round(opts.learn_restart_s / self.period))) if opts.learn_restart_s > 0 else 0
         self.restart_iters = int(opts.learn_restart_iters)
@@ -339,14 +360,28 @@ class Learner:
         self.t_next: float | None = None
         self.n_samples = 0
         self.n_restarts_taken = 0
+        self.Wsum = np.zeros((2, 39))
+        self.n_sum = 0
         self.cost = 0.0
 
     def due(self, t: float) -> bool:
         """Whether a sample is due at t (one every ``period`` s from the first call)."""
         return self.t_next is None or t + 1e-9 >= self.t_next
 
+    def accumulate(self, R, xi, y) -> None:
+        """Add one measurement's W to the current window (learn_average)."""
+        w_accumulate(self.Wsum, R, xi, y)
+        self.n_sum += 1
+
+    def drop_window(self) -> None:
+        """Forget the current window (the feature left the image)."""
+        self.Wsum[:] = 0.0
+        self.n_sum = 0
+
     def sample(self, t: float, R, xi, y) -> None:
-        """Add W(R, xi, y) (eq. 35) and re-solve: ``iters`` Gauss-Newton steps from the current
+        """Add W(R, xi, y) (eq. 35; with ``average`` the mean W of the measurements accumulated
+        since the last sample instead, which is as exact, sum_k W_k theta_true = 0, and averages
+        the pixel noise) and re-solve: ``iters`` Gauss-Newton steps from the current
         solution and, every ``restart_every`` samples, a restart with all the information so
         far: "structured" from the structured fit (``structured_from_theta``) of the *linear*
         problem's solution (convex, so no basin to miss; its angle stays ~20 deg but its fit lies
@@ -357,7 +392,12 @@ class Learner:
         self.t_next = (t if self.t_next is None else self.t_next) + self.period
         while self.t_next <= t + 1e-9:
             self.t_next += self.period
-        information_update(self.Rinfo, cm.W_matrix(R, xi, y), self.inv_sigma)
+        if self.average and self.n_sum > 0:
+            W = self.Wsum / self.n_sum
+            self.drop_window()
+        else:
+            W = cm.W_matrix(R, xi, y)
+        information_update(self.Rinfo, W, self.inv_sigma)
         self.cost = learn_solve(self.phi, self.phi0, self.p0inv, self.Rinfo, self.free,
                                 self.structured, self.iters, self.max_step)
         self.n_samples += 1

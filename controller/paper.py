@@ -324,8 +324,15 @@ class PaperController:
             self._args = self._kernel_args()
         self._kernel(float(t), z, *self._args)
         self._store_image(t, z)
-        if self._learner is not None and z[14] >= 0.5 and self._learner.due(t):
-            self._learn(t, z)
+        lr = self._learner
+        if lr is not None:
+            if z[14] < 0.5:
+                lr.drop_window()
+            else:
+                if lr.average:
+                    lr.accumulate(euler_to_R(z[6], z[7], z[8]), z[0:3], z[12:14])
+                if lr.due(t):
+                    self._learn(t, z)
         o = self._out
         return Command(u=float(o[O_U]), tau=o[O_TAU_X:O_TAU_Z + 1].copy(),
                        rates_sp=o[O_WD_P:O_WD_R + 1].copy())

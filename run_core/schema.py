@@ -103,7 +103,7 @@ SCENARIO_SCHEMA: dict = {
             "learning": {"enum": ["none", "structured", "ls"]},
             "learn_period": POSITIVE, "learn_sigma": POSITIVE, "learn_prior_rel": POSITIVE,
             "learn_iters": {"type": "integer", "minimum": 1, "maximum": 50},
-            "learn_tau_s": NON_NEGATIVE, "learn_max_step": POSITIVE, "learn_restart_s": NON_NEGATIVE,
+            "learn_tau_s": NON_NEGATIVE, "learn_max_step": POSITIVE, "learn_average": {"type": "boolean"}, "learn_restart_s": NON_NEGATIVE,
             "learn_restart_iters": {"type": "integer", "minimum": 1, "maximum": 500},
         }, "controller.config.EstimatorOptions"),
         "robust": _table({

@@ -49,7 +49,8 @@ def _fly(scenario: str, variant: str, jit: bool) -> np.ndarray:
 
 
 @pytest.mark.parametrize("scenario, variant", [("paper", "-"), ("robust", "-"),
-                                               ("paper", "ibvs-calibrated"), ("paper", "paper-noadapt")])
+                                               ("paper", "ibvs-calibrated"), ("paper", "paper-noadapt"),
+                                               ("robust-learning", "-")])
 def test_compiled_and_interpreted_controllers_agree(scenario, variant):
     a, b = _fly(scenario, variant, True), _fly(scenario, variant, False)
     assert a.shape == b.shape == (500, 11)

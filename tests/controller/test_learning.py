@@ -131,6 +131,36 @@ def test_the_paper_law_with_the_learner_converges_from_30_percent_high():
     assert final_px < 1.0, log
 
 
+def test_with_pixel_noise_the_averaged_regressor_keeps_learning():
+    """0.5 px of pixel noise: learn_sigma = 40 px m (depth ~80 m times 0.5 px) and the regressor
+    averaged over each 0.1 s window: the angle falls from 16.1 deg (measured 2.9 deg at 20 s; not
+    the < 2 deg of the noise-free runs) and the image converges; the instantaneous regressor
+    (learn_average = False) ends further off than it started (measured 29 deg)."""
+    from run_core.direct import PixelNoise
+    sc = scenario("robust-learning", estimate__error="random", estimate__seed=0,
+                  run__pixel_noise_px=0.5, estimator__learn_sigma=40.0)
+    ctrl = make_controller(sc.controller_cfg)
+    noise = PixelNoise(0.5, 0)
+    h = sc.period_s
+    with Plant(ensure_fmu(), sc.plant_params) as p:
+        for k in range(int(round(30.0 / h))):
+            m = noise.apply(measurement_from_outputs(p.outputs(), k * h))
+            c = ctrl.step(k * h, m)
+            p.set_inputs(c.u, *c.tau)
+            p.do_step(h)
+        y = measurement_from_outputs(p.outputs(), 0.0).pixel
+    assert estimate_quality(ctrl.theta, CAM)["angle_deg"] < 5.0
+    assert np.linalg.norm(y - sc.targets.y_d) < 1.0
+
+
+def test_the_window_regressor_is_the_camera_models():
+    R, xi, y = euler_to_R(0.1, -0.2, 0.3), np.array([1.0, -2.0, -55.0]), np.array([300.0, 250.0])
+    W = np.zeros((2, 39))
+    est.w_accumulate(W, R, xi, y)
+    est.w_accumulate(W, R, xi, y)
+    assert np.array_equal(W, 2 * cm.W_matrix(R, xi, y))
+
+
 def test_learning_and_the_robust_adapt_option_are_refused_together():
     sc = scenario("robust-learning", robust__adapt=True)
     with pytest.raises(ValueError, match="choose one"):
