@@ -19,6 +19,10 @@ Resolutions (docs/model.md, "Estimator gaps and resolutions", EstimatorOptions):
 * U2 (never written down in the paper): "none" or "det_barrier"
   U2 = rho D0 / D, D = det(A_p A_p^T), A_p = [A5, -A4, A3, A6] (after eq. 42); A_p is affine in
   theta so dD/dtheta = 2 sum (adj(G) A_p) * dA_p/dtheta is exact (camera_model.functional_A).
+* The learning estimator (EstimatorOptions.learning, not the paper's; ``Learner`` below)
+  replaces eq. 37 by a batch least-squares solution of the stacked e_j over the whole flight,
+  with theta constrained to the products of eq. 7 ("structured"): eq. 37 cannot learn theta's
+  direction from level flight (docs/controller.md, "The learning estimator").
 """
 from __future__ import annotations
 
@@ -313,8 +317,18 @@ def learn_solve(phi, phi0, p0inv, Rinfo, free, structured, iters, max_step):
 class Learner:
     """The learning estimator (EstimatorOptions.learning; module notes above).
 
-    theta0_39 : (39,) the initial estimate (its n33 is kept fixed: 1 in the paper's 38-parameter
-    mode).  ``sample`` adds the regressor of one measurement and re-solves; ``target`` is the
+    Parameters
+    ----------
+    opts : controller.config.EstimatorOptions
+        learning ("structured" | "ls"), learn_period s, learn_sigma px m, learn_prior_rel,
+        learn_average, learn_iters, learn_max_step (prior stds), learn_restart_s s,
+        learn_restart_iters, floor_rel.
+    theta0_39 : ndarray, shape (39,)
+        The initial estimate and the prior's mean (its n33 is kept fixed: 1 in the paper's
+        38-parameter mode).
+
+    Attributes: Rinfo (39, 39) square-root information, 1/(px m) per unit theta; phi (15,) =
+    [N (12) px, x (3) m] ("structured") or (39,) theta ("ls"); cost, n_samples.  ``sample`` adds the regressor of one measurement and re-solves; ``target`` is the
     least-squares theta39 that theta-hat is pulled to (PaperController: first-order, time
     constant learn_tau_s).
     """
@@ -355,6 +369,7 @@ class Learner:
         return 1.0 / sd ** 2
 
     def reset(self):
+        """Back to the prior: no information (R = 0), phi = phi0, no window, no samples."""
         self.Rinfo = np.zeros((39, 39))
         self.phi = self.phi0.copy()
         self.t_next: float | None = None
