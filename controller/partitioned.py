@@ -188,6 +188,11 @@ class PartitionedController:
         self.fit: tuple[float, float, np.ndarray] | None = None   # the last (s, delta, t)
 
     @property
+    def theta(self) -> np.ndarray:
+        """The inner law's estimate theta-hat (39,)."""
+        return self.inner.theta
+
+    @property
     def z_bar(self) -> float:
         """The height target the image has moved to, m (NED)."""
         return float(self.inner._prm[P_Z_BAR])
@@ -289,6 +294,7 @@ class CalibratedPointsController:
         self.inner._rprm[Q_EXTERNAL] = 1.0
         self.t_prev: float | None = None
 
+    theta = PartitionedController.theta
     z_bar = PartitionedController.z_bar
     psi_bar = PartitionedController.psi_bar
     trace = PartitionedController.trace
