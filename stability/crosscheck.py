@@ -179,6 +179,10 @@ def predicted_with_delay(report: StabilityReport, delay_s: float, pade_order: in
     return dict(s=mo["s"], stable=mo["stable"], verdict=verdict(mo))
 
 
+#: longest nonlinear run of a cross-check near a margin, s of simulated time
+MAX_CHECK_S = 600.0
+
+
 def nonlinear_cross_check(report: StabilityReport, duration_s: float = 30.0,
                           delay_factors=(0.7, 1.5), k1_factors=(0.9, 1.1),
                           decay_k1=(1.0,), out_dir=None, progress=None) -> dict:
@@ -188,7 +192,9 @@ def nonlinear_cross_check(report: StabilityReport, duration_s: float = 30.0,
        rate (:func:`modal_decay`; for each K1 factor in ``decay_k1``).
     2. ``delay``: input delays of ``delay_factors`` x the sampled delay margin (rounded to whole
        periods): converge below, not above (:func:`convergence`).
-    3. ``k1``: K1 x ``k1_factors`` x the K1 gain margin: converge below, not above.
+    3. ``k1``: K1 x ``k1_factors`` x the K1 gain margin: converge below, not above (a run
+       predicted to converge lasts until the predicted slowest mode has halved twice over,
+       ``duration_s`` at least, :data:`MAX_CHECK_S` at most).
 
     ``progress`` (callable(str) or None) is told each nonlinear run as it starts.
 
@@ -203,10 +209,10 @@ def nonlinear_cross_check(report: StabilityReport, duration_s: float = 30.0,
     n_runs = len(decay_k1) + len(delay_factors) + (len(k1_factors) if math.isfinite(km0) else 0)
     done = [0]
 
-    def say(what: str) -> None:
+    def say(what: str, t_sim: float = duration_s) -> None:
         done[0] += 1
         if progress is not None:
-            progress(f"nonlinear cross-check {done[0]}/{n_runs}: {what} ({duration_s:g} s simulated)")
+            progress(f"nonlinear cross-check {done[0]}/{n_runs}: {what} ({t_sim:.0f} s simulated)")
     out = dict(duration_s=duration_s, perturbation=dict(DEFAULT_PERTURBATION), decay=[],
                delay=[], k1=[])
     sub = (lambda name: None) if out_dir is None else (lambda name: Path(out_dir) / name)
@@ -233,14 +239,20 @@ def nonlinear_cross_check(report: StabilityReport, duration_s: float = 30.0,
     for f in k1_factors:
         if not math.isfinite(km):
             break
-        say(f"K1 at {f:g} x its gain margin")
-        run = nonlinear_run(report, duration_s, k1_scale=f * km, out_dir=sub(f"k1_x{f:g}"))
-        c = convergence(run)
         pred = "converges" if f < 1 else "diverges"
         lin = linearize_controller(report.scenario, report.equilibrium, report.estimate,
                                    k1_scale=f * km)
         mo = modes(closed_loop(report.plant_sampled, lin.discrete))[0]
-        out["k1"].append(dict(factor=f, k1_scale=f * km, predicted=pred,
+        # below the margin the loop is lightly damped: simulate long enough for the predicted
+        # slowest mode to halve twice over (convergence() wants the last window below half the
+        # first), at most MAX_CHECK_S
+        t_run = duration_s
+        if pred == "converges" and mo["s"].real < 0:
+            t_run = min(max(duration_s, 2 * math.log(2) / -mo["s"].real + 10.0), MAX_CHECK_S)
+        say(f"K1 at {f:g} x its gain margin", t_run)
+        run = nonlinear_run(report, t_run, k1_scale=f * km, out_dir=sub(f"k1_x{f:g}"))
+        c = convergence(run)
+        out["k1"].append(dict(factor=f, k1_scale=f * km, predicted=pred, duration_s=t_run,
                               predicted_mode=_jsonable(dict(s=mo["s"], verdict=verdict(mo))),
                               nonlinear=c, agrees=c["verdict"] == pred))
     out["all_agree"] = all(e["agrees"] for k in ("decay", "delay", "k1") for e in out[k])
