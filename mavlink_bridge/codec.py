@@ -108,14 +108,16 @@ def state_problem(msg, limits: StateLimits) -> str | None:
             return "state_out_of_range"
         return None
     if mid == mav.MAVLINK_MSG_ID_IMAGE_FEATURES:
-        if msg.count > MAX_FEATURES:
+        count, visible = msg.count, msg.visible
+        if count > MAX_FEATURES:
             return "bad_feature_count"
-        if msg.count >= 1 and msg.visible & 1:
-            u, v = msg.u[0], msg.v[0]
-            if not (isfinite(u) and isfinite(v)):
-                return "non_finite_state"
-            if abs(u) > limits.pixel_max_px or abs(v) > limits.pixel_max_px:
-                return "state_out_of_range"
+        for i in range(count):
+            if visible >> i & 1:
+                u, v = msg.u[i], msg.v[i]
+                if not (isfinite(u) and isfinite(v)):
+                    return "non_finite_state"
+                if abs(u) > limits.pixel_max_px or abs(v) > limits.pixel_max_px:
+                    return "state_out_of_range"
         return None
     return "not_a_state"
 
@@ -190,7 +192,7 @@ def heartbeat(kind: str, active: bool = True, status: int | None = None) -> "mav
                                          0, 0, state, 3)
 
 
-def state_fields(outputs: dict, t: float) -> tuple:
+def state_fields(outputs: dict, t: float, points: tuple | None = None) -> tuple:
     """Plant outputs at time t -> ((wire.ATTITUDE, values), (wire.LOCAL_POSITION_NED, values),
     (wire.IMAGE_FEATURES, values)), the state of one step for :meth:`Link.send_wire`.
 
@@ -201,13 +203,33 @@ def state_fields(outputs: dict, t: float) -> tuple:
         [rad] ZYX; p, q, r [rad/s] FRD; img_u, img_v [px]; visible (0/1).
     t : float
         Simulation time of the outputs, s.
+    points : (pixels (n, 2) px, visible (n,) bool) or None
+        Several feature points (fmu_plant.Plant.features, n <= MAX_FEATURES): IMAGE_FEATURES
+        carries all n (count = n, visible bit i = point i + 1); None: the one feature of
+        ``outputs`` (count = 1).
     """
     o = outputs
     ms = int(round(t * 1e3))
+    if points is None:
+        feat = (stamp_usec(t), [o["img_u"], *_PAD], [o["img_v"], *_PAD], 0, 1,
+                1 if o["visible"] > 0.5 else 0)
+    else:
+        pixels, visible = points
+        n = len(pixels)
+        pad = [0.0] * (MAX_FEATURES - n)
+        bits = sum(1 << i for i in range(n) if visible[i])
+        feat = (stamp_usec(t), [float(p) for p in pixels[:, 0]] + pad, [float(p) for p in pixels[:, 1]] + pad,
+                0, n, bits)
     return ((wire.ATTITUDE, (ms, o["phi"], o["theta"], o["psi"], o["p"], o["q"], o["r"])),
             (wire.LOCAL_POSITION_NED, (ms, o["x"], o["y"], o["z"], o["vx"], o["vy"], o["vz"])),
-            (wire.IMAGE_FEATURES, (stamp_usec(t), [o["img_u"], *_PAD], [o["img_v"], *_PAD], 0, 1,
-                                   1 if o["visible"] > 0.5 else 0)))
+            (wire.IMAGE_FEATURES, feat))
+
+
+def feature_points(feat) -> tuple[np.ndarray, np.ndarray]:
+    """IMAGE_FEATURES -> (pixels (count, 2) px, visible (count,) bool): every point it carries."""
+    n = feat.count
+    pixels = np.array([feat.u[:n], feat.v[:n]], dtype=float).T.reshape(n, 2)
+    return pixels, np.array([bool(feat.visible >> i & 1) for i in range(n)])
 
 
 def state_messages(outputs: dict, t: float) -> list:

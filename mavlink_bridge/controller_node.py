@@ -154,6 +154,8 @@ class ControllerNode:
         self._trace = getattr(controller, "trace", None)    # the cheap per-step diagnostics, if offered
         #: the controller's packed-measurement step, if offered (else step(t, Measurement))
         self._step_packed = getattr(controller, "step_packed", None)
+        #: a several-point controller's step (all points of IMAGE_FEATURES), if it is one
+        self._step_points = getattr(controller, "step_points", None)
         self._z = np.empty(len(MEASUREMENT_LAYOUT))         # the state being stepped on, packed
         self.steps = 0
         self.pending_intervals: dict[int, int] = {}      # message id -> requests sent
@@ -272,7 +274,10 @@ class ControllerNode:
                             detail=f"{gap:.3f} s without a state; integrating {self.cfg.max_gap_s:g} s")
         t_ctrl = t - self.clock_offset if self.clock_offset else t
         t1 = time.perf_counter()
-        if self._step_packed is not None:
+        if self._step_points is not None:          # several points (controller/partitioned.py)
+            pixels, visible = codec.feature_points(feat)
+            cmd = self._step_points(t_ctrl, z, pixels, None, visible)
+        elif self._step_packed is not None:
             cmd = self._step_packed(t_ctrl, z)
         else:
             cmd = self.ctrl.step(t_ctrl, measurement_of(t_ctrl, z))

@@ -64,7 +64,7 @@ from mavlink_bridge import codec
 from mavlink_bridge.link import Link
 from mavlink_bridge.onboard import FailsafeConfig, FailsafeEpisode, InverseDynamics
 from mavlink_bridge.pacer import RealtimePacer
-from run_core.direct import ViewWatch, divergence_reason, resolve_fmu, steps_per_second
+from run_core.direct import PointsTrack, ViewWatch, divergence_reason, resolve_fmu, steps_per_second
 from run_core.results import RunRecorder
 from run_core.scenario import Scenario, ScenarioError
 from run_core.stats import BoundedLog, Samples
@@ -166,6 +166,8 @@ class PlantNode:
         self.diags: dict[int, dict] = {}    # stamp [us] -> diagnostics, the last few
         self.diag_seen = False
         self._pending: tuple | None = None   # lockstep row (t, outputs, command, stamp) awaiting diagnostics
+        #: several feature points: their image over the run (run_core.direct.PointsTrack; set by run)
+        self.points: PointsTrack | None = None
         self._rec = self._progress = None
         self._every = 1
         self.sent_at: dict[int, float] = {}
@@ -322,9 +324,12 @@ class PlantNode:
         """Send the state of time t [s] (ATTITUDE, LOCAL_POSITION_NED, IMAGE_FEATURES in one
         chunk); returns its stamp [us]."""
         stamp = codec.stamp_usec(t)
+        points = outputs.get("points")
         if self.occluded is not None and self.occluded(t):
             outputs = {**outputs, "visible": 0.0}
-        parts = codec.state_fields(outputs, t)
+            if points is not None:
+                points = (points[0], np.zeros(len(points[1]), bool))
+        parts = codec.state_fields(outputs, t, points)
         self.published = stamp
         self.sent_at = {stamp: time.perf_counter()}
         self.link.send_wire(*parts)
@@ -391,10 +396,11 @@ class PlantNode:
         computes step k + 1 (once the state of k + 1 is out and IBVS_DIAGNOSTICS of k has arrived),
         so recording overlaps the other process.
         """
-        if scenario.controller_cfg.targets.points_d is not None:
-            raise ScenarioError(f"controller.variant {scenario.controller_cfg.variant!r} (several feature "
-                                f"points) runs with --transport direct only: the MAVLink loop carries one "
-                                f"point so far")
+        if scenario.controller_cfg.true_camera is not None and scenario.targets.points_d is not None:
+            raise ScenarioError(f"controller.variant {scenario.controller_cfg.variant!r} needs each point's "
+                                f"true depth, which IMAGE_FEATURES does not carry: --transport direct only")
+        self.points = (PointsTrack(scenario.targets.points_d, scenario.goal)
+                       if scenario.targets.points_d is not None else None)
         for name in ("input_delay_s", "pixel_noise_px"):
             if getattr(scenario, name, 0.0):
                 raise ScenarioError(f"run.{name} is implemented by the direct transport only "
@@ -437,6 +443,9 @@ class PlantNode:
             extra = self._extra(scenario, wall0)
             if self.extra_at_end is not None:
                 extra.update(self.extra_at_end())
+            if self.points is not None:
+                self.points.write(Path(out_dir), plots)
+                extra.update(self.points.summary())
             summary = self._rec.finish(diverged, reason, extra, plots=plots)
         log.info("run ended: %s", reason)
         return summary
@@ -450,8 +459,8 @@ class PlantNode:
         """Steps 0..n_steps; returns (diverged, reason)."""
         cfg, h = self.cfg, self.h
         lockstep = cfg.mode == "lockstep"
-        y = self.y_now = plant.outputs()
-        bad = divergence_reason(y) or self.view.update(0.0, y["visible"] > 0.5)
+        y = self.y_now = self._read(plant)
+        bad = divergence_reason(y) or self.view.update(0.0, self._visible(y))
         if bad is None:
             self.handshake(y)
         self.pacer.begin()
@@ -488,13 +497,27 @@ class PlantNode:
                 plant.do_step(h)
             except FMUError as exc:
                 return True, f"plant rejected the step: {exc}"
-            y = self.y_now = plant.outputs()
-            bad = divergence_reason(y) or self.view.update(t + h, y["visible"] > 0.5)
+            y = self.y_now = self._read(plant)
+            bad = divergence_reason(y) or self.view.update(t + h, self._visible(y))
             if lockstep and self.failsafe is None and bad is None:
                 self.publish(y, t + h)
                 if self._pending is not None and self._pending[3] in self.diags:
                     self._flush()          # while the controller computes the next step
         return False, "completed"
+
+    def _read(self, plant: Plant) -> dict:
+        """The FMU outputs by name; with several feature points also ``points`` = (pixels (n, 2)
+        px, visible (n,) bool) of Plant.features."""
+        y = plant.outputs()
+        if self.points is not None:
+            pixels, _, visible = plant.features()
+            y["points"] = (pixels, visible)
+        return y
+
+    def _visible(self, y: dict) -> bool:
+        """The feature in view: the one feature's flag, or (several points) all of them."""
+        pts = y.get("points")
+        return bool(pts[1].all()) if pts is not None else y["visible"] > 0.5
 
     @property
     def _recover(self) -> bool:
@@ -548,7 +571,13 @@ class PlantNode:
         return cmd
 
     def _record(self, t: float, y: dict, cmd, diag) -> None:
-        err = self._rec.record(t, y, cmd, diag)
+        pts = y.get("points")
+        if pts is None:
+            err = self._rec.record(t, y, cmd, diag)
+        else:
+            rms = self.points.add(int(round(t / self.h)), *pts)
+            err = self._rec.record(t, y, cmd, diag, image_error=rms)
+            self.points.pose = (y["x"], y["y"], y["z"], y["psi"])
         if self._progress is not None and round(t / self.h) % self._every == 0:
             self._progress(t, err)
 

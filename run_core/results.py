@@ -161,10 +161,11 @@ class RunRecorder:
         self._first_after_above: float | None = None   # t of the first row after the last >= 1 px
         self._max_dz = 0.0
 
-    def record(self, t: float, outputs: dict, command: Command | None, diag: dict | tuple | None) -> float:
+    def record(self, t: float, outputs: dict, command: Command | None, diag: dict | tuple | None,
+               image_error: float | None = None) -> float:
         """Append one row from the plant outputs by name; returns the image error |y - y_d| in px
-        (NaN if not visible)."""
-        return self.record_state(t, [outputs[c] for c in STATE_COLUMNS], command, diag)
+        (NaN if not visible; ``image_error`` as in :meth:`record_state`)."""
+        return self.record_state(t, [outputs[c] for c in STATE_COLUMNS], command, diag, image_error)
 
     def record_state(self, t: float, state, command: Command | None, diag: dict | tuple | None,
                      image_error: float | None = None) -> float:

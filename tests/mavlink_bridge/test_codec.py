@@ -74,6 +74,29 @@ def test_pack_state_is_the_packed_measurement(pair, visible):
         np.testing.assert_array_equal(getattr(back, name), getattr(m, name))
 
 
+def test_several_points_round_trip_and_each_visible_point_is_checked(pair):
+    """IMAGE_FEATURES with 5 points: count 5, visible bit i = point i + 1; feature_points gives
+    the float32 of each pixel back; a NaN in a visible point is rejected, in a hidden one not."""
+    plant, ctrl = pair
+    pixels = np.array([[10.5, 20.25], [30.1, 40.2], [50.0, 60.0], [70.7, 80.8], [90.0, 99.9]])
+    visible = np.array([True, False, True, True, False])
+    plant.send_wire(*codec.state_fields(OUTPUTS, 2.0, (pixels, visible)))
+    att, pos, feat = ctrl.poll(1.0)
+    assert feat.count == 5 and feat.visible == 0b01101
+    got, vis = codec.feature_points(feat)
+    np.testing.assert_array_equal(got, pixels.astype(np.float32).astype(float))
+    np.testing.assert_array_equal(vis, visible)
+    assert codec.state_problem(feat, codec.StateLimits()) is None
+    hidden_nan = pixels.copy()
+    hidden_nan[1] = np.nan                       # point 2 is not visible: carries no measurement
+    plant.send_wire(*codec.state_fields(OUTPUTS, 2.002, (hidden_nan, visible)))
+    assert codec.state_problem(ctrl.poll(1.0)[2], codec.StateLimits()) is None
+    bad = pixels.copy()
+    bad[3, 0] = np.nan                           # point 4 is visible
+    plant.send_wire(*codec.state_fields(OUTPUTS, 2.004, (bad, visible)))
+    assert codec.state_problem(ctrl.poll(1.0)[2], codec.StateLimits()) == "non_finite_state"
+
+
 @pytest.mark.parametrize("mode", ["torque", "rate"])
 def test_setpoint_round_trip(pair, mode):
     plant, ctrl = pair

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+from fmu_plant import PARAMETER_DEFAULTS
 from mavlink_bridge import codec, dialect
 from mavlink_bridge.cosim import run_cosim
 from mavlink_bridge.link import Link, LinkConfig
@@ -26,6 +27,9 @@ from mavlink_bridge.transport import MemoryTransport, TcpTransport
 from run_core.scenario import load_scenario
 
 from .attacker import frames, setpoint
+
+#: the FMU parameters the vehicle serves over the PARAM protocol (all of the variable table's)
+N_PARAMS = len(PARAMETER_DEFAULTS)
 
 mav = codec.mav
 BIN = Path(sys.executable).parent
@@ -285,7 +289,7 @@ def test_pymavlink_gcs_gets_an_answer_to_everything_and_the_trajectory_is_unchan
     for gcs in (gcs_udp, gcs_tcp):
         assert gcs.error is None and not gcs.pending, (gcs.url, gcs.error, gcs.pending)
         assert {i: r for i, r in gcs.acks.items()} == {i: c[3] for i, c in enumerate(COMMANDS)}, gcs.url
-        assert len(gcs.params) == 44 and gcs.params[3][0] == "Iyy"
+        assert len(gcs.params) == N_PARAMS and gcs.params[3][0] == "Iyy"
         assert dict((n, v) for n, v, _ in gcs.params.values())["m"] == 4.5          # PARAM_SET changed nothing
         assert gcs.replies["mission_count"] == 0
         assert gcs.replies["AUTOPILOT_VERSION"]["capabilities"] & mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
@@ -388,7 +392,7 @@ def test_mavsdk_discovers_the_vehicle_and_reads_everything(tmp_path):
         done.set()
         run.join(60)
     assert {"quaternion", "position", "velocity", "euler", "version", "param"} <= set(got), set(got)
-    assert got["param"] == pytest.approx(4.5) and len(all_params.float_params) == 44
+    assert got["param"] == pytest.approx(4.5) and len(all_params.float_params) == N_PARAMS
     assert (got["version"].flight_sw_major, got["version"].flight_sw_minor) == (0, 1)
     assert abs(got["quaternion"].w) > 0.9 and tel.in_air()
     assert all(connected), "MAVSDK dropped the vehicle (heartbeat timeout)"
@@ -419,7 +423,7 @@ def test_mavproxy_on_the_observer_port_fetches_every_parameter(tmp_path):
     try:
         run.start()
         deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and not any("Received 44 parameters" in ln for ln in seen):
+        while time.monotonic() < deadline and not any(f"Received {N_PARAMS} parameters" in ln for ln in seen):
             try:
                 seen.append(lines.get(timeout=0.5))
             except queue.Empty:
@@ -430,7 +434,7 @@ def test_mavproxy_on_the_observer_port_fetches_every_parameter(tmp_path):
         os.killpg(proxy.pid, 15)
         proxy.wait(10)
     assert any("Detected vehicle 1:1" in ln for ln in seen), seen
-    assert any("Received 44 parameters" in ln for ln in seen), seen
+    assert any(f"Received {N_PARAMS} parameters" in ln for ln in seen), seen
     assert not any("link 1 down" in ln or "no link" in ln for ln in seen), seen
     s = result["s"]
     assert s["reason"] == "completed" and s["observer"]["by_type"]["PARAM_REQUEST_LIST"] >= 1

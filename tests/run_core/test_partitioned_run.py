@@ -59,11 +59,31 @@ def test_partitioned_converges_to_the_goal_known_only_by_its_image(tmp_path):
     assert json.loads((tmp_path / "summary.json").read_text())["n_points"] == 4
 
 
-def test_mavlink_transports_refuse_the_variant_for_now(tmp_path):
+def test_over_mavlink_the_points_travel_in_image_features_and_the_run_matches_direct(tmp_path):
+    """UDP lockstep, controller in its own process: IMAGE_FEATURES carries the four points
+    (count 4, visible bits 0..3); the run equals the direct one up to the float32 of the fields."""
     from mavlink_bridge.cosim import run_cosim
 
-    with pytest.raises(ScenarioError, match="--transport direct only"):
-        run_cosim(load_scenario("partitioned", duration_s=1.0), tmp_path, transport="memory")
+    sc = load_scenario("partitioned", duration_s=4.0)
+    a = run_direct(sc, tmp_path / "direct", plots=False)
+    b = run_cosim(sc, tmp_path / "udp", transport="udp")
+    assert b["reason"] == "completed" and b["controller_exit_code"] == 0 and b["rejected_messages"] == 0
+    assert b["n_points"] == 4
+    pa, pb = np.load(tmp_path / "direct" / "points.npy"), np.load(tmp_path / "udp" / "points.npy")
+    assert pa.shape == pb.shape == (4 * 50 + 1, 4, 2)
+    assert np.max(np.abs(pa - pb)) < 1e-3                     # px
+    assert abs(a["final_image_error_px"] - b["final_image_error_px"]) < 1e-3
+    assert a["final_image_error_px"] < 0.9 * float(np.sqrt(np.mean(np.sum(
+        (pa[0] - a["desired_points_px"]) ** 2, axis=1))))   # it is servoing
+
+
+def test_the_calibrated_baseline_is_refused_over_mavlink(tmp_path):
+    """It needs every point's true depth, which IMAGE_FEATURES does not carry."""
+    from mavlink_bridge.cosim import run_cosim
+
+    sc = build_scenario(doc(controller={"variant": "ibvs-calibrated-points"}, run={"duration_s": 1.0}))
+    with pytest.raises(ScenarioError, match="true depth"):
+        run_cosim(sc, tmp_path, transport="memory")
 
 
 def test_the_calibrated_baseline_converges_faster_and_closer(tmp_path):
