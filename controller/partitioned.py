@@ -44,12 +44,30 @@ import numpy as np
 
 from . import camera_model as cm
 from .backstepping import euler_to_R
+from .jit import njit
 from .multipoint import ibvs_vehicle_command
 from .paper import P_PSI_BAR, P_YD_U, P_YD_V, P_Z_BAR
 from .robust import Q_EXTERNAL, R_EXT_E, R_EXT_N, RobustController
 from .types import Command
 
 
+@njit
+def _dehom_map(pixels, M):
+    """Rows dehom(M [y; 1]) of pixels (n, 2) through the 3x3 matrix M, and their third
+    homogeneous coordinate (n,)."""
+    n = pixels.shape[0]
+    out = np.empty((n, 2))
+    w = np.empty(n)
+    for i in range(n):
+        u, v = pixels[i, 0], pixels[i, 1]
+        h0 = M[0, 0] * u + M[0, 1] * v + M[0, 2]
+        h1 = M[1, 0] * u + M[1, 1] * v + M[1, 2]
+        h2 = M[2, 0] * u + M[2, 1] * v + M[2, 2]
+        out[i, 0], out[i, 1], w[i] = h0 / h2, h1 / h2, h2
+    return out, w
+
+
+@njit
 def level_pixels(pixels: np.ndarray, N3: np.ndarray, R_tilt: np.ndarray) -> np.ndarray:
     """Pixels of the virtual level camera: y_v = dehom(N3 R_tilt N3^-1 [y; 1]).
 
@@ -67,12 +85,11 @@ def level_pixels(pixels: np.ndarray, N3: np.ndarray, R_tilt: np.ndarray) -> np.n
     ndarray, shape (n, 2)
         De-rotated pixels, px.
     """
-    y = np.asarray(pixels, float)
-    H = N3 @ R_tilt @ np.linalg.inv(N3)
-    h = np.column_stack([y, np.ones(len(y))]) @ H.T
-    return h[:, :2] / h[:, 2:3]
+    n3 = np.ascontiguousarray(N3)
+    return _dehom_map(np.ascontiguousarray(pixels), n3 @ np.ascontiguousarray(R_tilt) @ np.linalg.inv(n3))[0]
 
 
+@njit
 def ground_coords(pixels_level: np.ndarray, N3: np.ndarray) -> np.ndarray:
     """Ground coordinates g (eq. 1 of the module docstring) of level-camera pixels.
 
@@ -90,14 +107,41 @@ def ground_coords(pixels_level: np.ndarray, N3: np.ndarray) -> np.ndarray:
         camera's height above the points' plane, m/m. Rays that do not point down (q_z <= 0)
         give NaN.
     """
-    y = np.asarray(pixels_level, float)
-    q = np.column_stack([y, np.ones(len(y))]) @ np.linalg.inv(N3).T
-    qz = np.where(q[:, 2] > 0.0, q[:, 2], np.nan)
-    return q[:, :2] / qz[:, None]
+    g, qz = _dehom_map(np.ascontiguousarray(pixels_level), np.linalg.inv(np.ascontiguousarray(N3)))
+    for i in range(g.shape[0]):
+        if not qz[i] > 0.0:
+            g[i, 0] = g[i, 1] = np.nan
+    return g
+
+
+@njit
+def _similarity(g, g_d):
+    """(s, delta, t0, t1) of :func:`similarity_fit`; s = NaN when the desired points coincide."""
+    n = g.shape[0]
+    m0 = m1 = d0 = d1 = 0.0
+    for i in range(n):
+        m0 += g[i, 0]
+        m1 += g[i, 1]
+        d0 += g_d[i, 0]
+        d1 += g_d[i, 1]
+    m0, m1, d0, d1 = m0 / n, m1 / n, d0 / n, d1 / n
+    re = im = den = 0.0
+    for i in range(n):                          # sum conj(zd') z' and sum |zd'|^2
+        a0, a1 = g_d[i, 0] - d0, g_d[i, 1] - d1
+        b0, b1 = g[i, 0] - m0, g[i, 1] - m1
+        re += a0 * b0 + a1 * b1
+        im += a0 * b1 - a1 * b0
+        den += a0 * a0 + a1 * a1
+    if den == 0.0:
+        return np.nan, 0.0, 0.0, 0.0
+    re, im = re / den, im / den                 # a = s e^{i delta}
+    return math.hypot(re, im), math.atan2(im, re), m0 - (re * d0 - im * d1), m1 - (re * d1 + im * d0)
 
 
 def similarity_fit(g: np.ndarray, g_d: np.ndarray) -> tuple[float, float, np.ndarray]:
-    """Least-squares 2-D similarity g_i ~ s Rot(delta) g_d,i + t (eq. 2 of the module docstring).
+    """Least-squares 2-D similarity g_i ~ s Rot(delta) g_d,i + t (eq. 2 of the module docstring;
+    Umeyama's closed form, in complex numbers z = g_x + i g_y: a = sum conj(zd') z' / sum |zd'|^2
+    over the centred sets, s = |a|, delta = arg a, t = mean(z) - a mean(zd)).
 
     Parameters
     ----------
@@ -118,21 +162,17 @@ def similarity_fit(g: np.ndarray, g_d: np.ndarray) -> tuple[float, float, np.nda
     ValueError
         Fewer than two points, or the desired points all coincide.
     """
-    g = np.asarray(g, float)
-    g_d = np.asarray(g_d, float)
+    g = np.ascontiguousarray(g, dtype=float)
+    g_d = np.ascontiguousarray(g_d, dtype=float)
     if len(g) < 2 or g.shape != g_d.shape:
         raise ValueError(f"similarity_fit needs n >= 2 matching points, got {g.shape} and {g_d.shape}")
-    z = g[:, 0] + 1j * g[:, 1]
-    zd = g_d[:, 0] + 1j * g_d[:, 1]
-    zc, zdc = z - z.mean(), zd - zd.mean()
-    den = float(np.vdot(zdc, zdc).real)
-    if den == 0.0:
+    s, delta, t0, t1 = _similarity(g, g_d)
+    if math.isnan(s):
         raise ValueError("similarity_fit: the desired points coincide")
-    a = np.vdot(zdc, zc) / den                 # sum conj(zd') z' / sum |zd'|^2 = s e^{i delta}
-    t = z.mean() - a * zd.mean()
-    return float(abs(a)), float(np.angle(a)), np.array([t.real, t.imag])
+    return s, delta, np.array([t0, t1])
 
 
+@njit
 def image_yaw_height_rates(s: float, delta: float, height_hat_m: float, k_psi: float, k_z: float,
                            yaw_rate_max: float, climb_rate_max: float) -> tuple[float, float]:
     """Rates of the yaw and height targets from the similarity of the point sets.
@@ -157,6 +197,24 @@ def image_yaw_height_rates(s: float, delta: float, height_hat_m: float, k_psi: f
     psi_rate = min(max(k_psi * delta, -yaw_rate_max), yaw_rate_max)
     z_rate = k_z * height_hat_m * math.log(1.0 / s) if s > 0.0 else climb_rate_max
     return psi_rate, min(max(z_rate, -climb_rate_max), climb_rate_max)
+
+
+@njit
+def outer_rates(pixels, points_d, n3, euler, height_hat_m, k_psi, k_z, yaw_rate_max, climb_rate_max):
+    """The whole outer step: (ok, s, delta, t0, t1, psi_bar_rate, z_bar_rate) from the measured
+    pixels (n, 2), the desired ones (n, 2), N3-hat (3, 3) and the Euler angles (3,) rad; ok is
+    False (and the rates 0) when a ray does not meet the ground or the fit is degenerate."""
+    r_tilt = euler_to_R(0.0, 0.0, euler[2]).T @ euler_to_R(euler[0], euler[1], euler[2])
+    g = ground_coords(level_pixels(pixels, n3, r_tilt), n3)
+    g_d = ground_coords(points_d, n3)
+    if not (np.all(np.isfinite(g)) and np.all(np.isfinite(g_d))):
+        return False, np.nan, np.nan, np.nan, np.nan, 0.0, 0.0
+    s, delta, t0, t1 = _similarity(g, g_d)
+    if math.isnan(s):
+        return False, s, delta, t0, t1, 0.0, 0.0
+    psi_rate, z_rate = image_yaw_height_rates(s, delta, height_hat_m, k_psi, k_z, yaw_rate_max,
+                                              climb_rate_max)
+    return True, s, delta, t0, t1, psi_rate, z_rate
 
 
 class PartitionedController:
@@ -204,7 +262,7 @@ class PartitionedController:
 
     def n3_hat(self) -> np.ndarray:
         """N3-hat (3, 3): the first three columns of the estimated projection matrix."""
-        return cm.split(cm.to39(self.inner.theta))[1][:, :3]
+        return np.ascontiguousarray(cm.to39(self.inner.theta)[27:].reshape(3, 4)[:, :3])
 
     def step_points(self, t: float, z: np.ndarray, pixels: np.ndarray, depth: np.ndarray,
                     visible: np.ndarray) -> Command:
@@ -230,15 +288,11 @@ class PartitionedController:
         if bool(np.all(visible)):
             zc[12:14] = np.mean(pixels, axis=0)
             zc[14] = 1.0
-            n3 = self.n3_hat()
-            r_tilt = euler_to_R(0.0, 0.0, z[8]).T @ euler_to_R(z[6], z[7], z[8])
-            g = ground_coords(level_pixels(pixels, n3, r_tilt), n3)
-            g_d = ground_coords(self.points_d, n3)
-            if np.all(np.isfinite(g)):
-                self.fit = similarity_fit(g, g_d)
-                psi_rate, z_rate = image_yaw_height_rates(
-                    self.fit[0], self.fit[1], op.height_hat_m, op.k_psi, op.k_z, op.yaw_rate_max,
-                    op.climb_rate_max)
+            ok, sc, delta, t0, t1, psi_rate, z_rate = outer_rates(
+                np.ascontiguousarray(pixels, dtype=float), self.points_d, self.n3_hat(), zc[6:9],
+                op.height_hat_m, op.k_psi, op.k_z, op.yaw_rate_max, op.climb_rate_max)
+            if ok:
+                self.fit = (sc, delta, np.array([t0, t1]))
                 prm = self.inner._prm
                 prm[P_PSI_BAR] += psi_rate * dt
                 prm[P_Z_BAR] += z_rate * dt
