@@ -10,6 +10,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 VARIANTS = ("paper", "paper-noadapt", "ibvs-calibrated", "robust", "partitioned", "ibvs-calibrated-points")
+#: the variants that servo several feature points (targets.points_d; step_points)
+POINT_VARIANTS = ("partitioned", "ibvs-calibrated-points")
 
 
 def _diag(*v):

@@ -23,7 +23,7 @@ from typing import Any, Iterable
 import jsonschema
 from jsonschema import Draft202012Validator
 
-from controller.config import VARIANTS
+from controller.config import POINT_VARIANTS, VARIANTS
 from fmu_plant import PARAMETER_DEFAULTS
 
 #: Most control periods a run may have: the recorder keeps every row in memory (about 0.8 kB a
@@ -265,7 +265,7 @@ def scenario_problems(doc: Any) -> list[str]:
     variant = sec("controller").get("variant", "paper")
     n_features = plant.get("n_features", 1)
     if ok("controller.variant", "plant.n_features", "targets.goal"):
-        if variant in ("partitioned", "ibvs-calibrated-points"):
+        if variant in POINT_VARIANTS:
             if not (isinstance(n_features, (int, float)) and n_features >= 2):
                 problems.append(f"plant.n_features: the variant {variant} needs at least 2 feature "
                                 f"points (n_features = {n_features!r})")

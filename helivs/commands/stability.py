@@ -5,10 +5,12 @@ import argparse
 import textwrap
 from pathlib import Path
 
+from controller.config import POINT_VARIANTS
 from run_core.jsonio import write_json
 from run_core.outdir import prepare_out_dir
 from run_core.scenario import load_scenario
 from stability import analyse, nonlinear_cross_check, summary_text, write_plots
+from stability.points import analyse_points, points_json, points_summary_text
 
 from .common import UsageError, add_fmi_option, fmu_for, phase_printer
 
@@ -40,7 +42,8 @@ def add_parser(sub) -> None:
                "  helivs stability                         # paper scenario, its estimate\n"
                "  helivs stability paper-true --json s.json --plots figs/\n"
                "  helivs stability paper --estimate 1.3 --no-cross-check\n"
-               "  helivs stability paper --fmi 3           # the FMI 3.0 FMU\n\n"
+               "  helivs stability paper --fmi 3           # the FMI 3.0 FMU\n"
+               "  helivs stability partitioned             # several points: the whole loop at once\n\n"
                "Exit status: the table of `helivs --help` (0 = the sampled closed loop is\n"
                "stable and every cross-check agrees, 1 otherwise).  See docs/stability.md.")
     p.add_argument("scenario", nargs="?", default="paper",
@@ -71,6 +74,8 @@ def add_parser(sub) -> None:
 def _run(args: argparse.Namespace) -> int:
     """Exit 0 if the sampled loop is stable and every cross-check agrees, 1 otherwise, 2 on errors."""
     scenario = load_scenario(args.scenario)
+    if scenario.controller_cfg.variant in POINT_VARIANTS:
+        return _run_points(args, scenario)
     if args.json:
         json_dir = Path(args.json).parent
         if Path(args.json).is_dir():
@@ -98,3 +103,26 @@ def _run(args: argparse.Namespace) -> int:
         print(f"figure {f}")
     ok = rep.stable and rep.cross_check.get("all_agree", True)
     return 0 if ok else 1
+
+
+def _run_points(args: argparse.Namespace, scenario) -> int:
+    """The several-point loop (stability.points): the whole sampled loop linearised at once."""
+    for flag in ("plots", "runs_dir"):
+        if getattr(args, flag):
+            raise UsageError(f"--{flag.replace('_', '-')} is not available for the several-point "
+                             f"variants (stability.points)")
+    if args.estimate != "scenario":
+        raise UsageError("--estimate: the several-point analysis uses the scenario's estimate "
+                         "(set [estimate] in the scenario)")
+    if args.json:
+        if Path(args.json).is_dir():
+            raise UsageError(f"--json {args.json}: is a directory (give a file name)")
+        prepare_out_dir(Path(args.json).parent, "--json", marker=False, allow_existing=True)
+    say = None if args.quiet else phase_printer("stability")
+    r = analyse_points(scenario, fmu_path=fmu_for(args), check_s=args.cross_check_duration + 10.0,
+                       progress=say)
+    print(points_summary_text(r))
+    if args.json:
+        write_json(args.json, points_json(r))
+        print(f"JSON written to {args.json}")
+    return 0 if r["stable"] and r["cross_check"]["agrees"] else 1
