@@ -36,7 +36,7 @@ from controller.paper import P_PSI_BAR, P_Z_BAR, S_DDU, S_DU, S_U
 from controller.types import MEASUREMENT_LAYOUT
 from fmu_plant import Plant, ensure_fmu
 
-from .common import PLANT_STATES, StabilityError, _ss, quaternion_chart
+from .common import PLANT_STATES, StabilityError, _ss
 from .loop import modes, verdict
 
 #: the closed loop's state, in A's order (module docstring)

@@ -11,7 +11,6 @@ squares of the stacked projection errors e_j = W_j theta over 10 Hz regressor sa
 from __future__ import annotations
 
 import hashlib
-import math
 
 import numpy as np
 import pytest
