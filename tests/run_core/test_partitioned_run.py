@@ -100,10 +100,11 @@ def test_the_calibrated_baseline_converges_faster_and_closer(tmp_path):
 
 
 def test_two_points_fix_yaw_and_height_too(tmp_path):
-    """n = 2 (the similarity exactly determined): the same goal, 0.0014 px and 0.2 mm at 60 s."""
-    sc = load_scenario("partitioned", overrides={"plant": {"n_features": 2}}, duration_s=40.0)
+    """n = 2 (the similarity exactly determined), the scenario's +-30 % estimate: below 1 px for
+    good from 41.2 s (0.25 px and 15 mm at 60 s)."""
+    sc = load_scenario("partitioned", overrides={"plant": {"n_features": 2}}, duration_s=50.0)
     assert sc.targets.points_d.shape == (2, 2)
     s = run_direct(sc, tmp_path, plots=False)
-    assert s["final_image_error_px"] < 0.5 and s["n_points"] == 2
-    assert np.max(np.abs(s["final_pose_error"]["position_m"])) < 0.05
+    assert s["final_image_error_px"] < 1.0 and s["time_to_1px_s"] < 50.0 and s["n_points"] == 2
+    assert np.max(np.abs(s["final_pose_error"]["position_m"])) < 0.1
     assert abs(s["final_pose_error"]["yaw_rad"]) < 1e-3
