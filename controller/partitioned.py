@@ -217,21 +217,15 @@ def outer_rates(pixels, points_d, n3, euler, height_hat_m, k_psi, k_z, yaw_rate_
     return True, s, delta, t0, t1, psi_rate, z_rate
 
 
-class PartitionedController:
-    """Variant "partitioned": several ground points, yaw and height from the image.
-
-    Parameters
-    ----------
-    cfg : controller.ControllerConfig
-        ``targets.points_d`` (n, 2) px, n >= 2: the desired image of the points, in the FMU's
-        point order; ``partitioned`` (PartitionedOptions) the outer loops' gains and bounds; the
-        rest as for "robust" (``theta0``: the estimate, from which N3-hat comes).
-    """
+class _PointsLaw:
+    """What the several-point laws share: the robust variant as the inner chain, the desired
+    image, the moving height and yaw targets and the step on n points (the centroid to the inner
+    law; all points in view: :meth:`_outer` moves the targets, else :meth:`_hold`)."""
 
     def __init__(self, cfg):
         pts = cfg.targets.points_d
         if pts is None or len(pts) < 2:
-            raise ValueError("variant 'partitioned' needs targets.points_d with at least 2 points")
+            raise ValueError(f"variant {cfg.variant!r} needs targets.points_d with at least 2 points")
         self.cfg = cfg
         self.points_d = np.asarray(pts, float)
         self.inner = RobustController(cfg)
@@ -240,10 +234,7 @@ class PartitionedController:
     def reset(self) -> None:
         """Back to t = 0: the inner law's state and the targets of the configuration."""
         self.inner.reset()
-        prm = self.inner._prm
-        prm[P_YD_U], prm[P_YD_V] = self.points_d.mean(axis=0)
         self.t_prev: float | None = None
-        self.fit: tuple[float, float, np.ndarray] | None = None   # the last (s, delta, t)
 
     @property
     def theta(self) -> np.ndarray:
@@ -260,11 +251,7 @@ class PartitionedController:
         """The yaw target the image has moved to, rad."""
         return float(self.inner._prm[P_PSI_BAR])
 
-    def n3_hat(self) -> np.ndarray:
-        """N3-hat (3, 3): the first three columns of the estimated projection matrix."""
-        return np.ascontiguousarray(cm.to39(self.inner.theta)[27:].reshape(3, 4)[:, :3])
-
-    def step_points(self, t: float, z: np.ndarray, pixels: np.ndarray, depth: np.ndarray,
+    def step_points(self, t: float, z: np.ndarray, pixels: np.ndarray, depth: np.ndarray | None,
                     visible: np.ndarray) -> Command:
         """One control period.
 
@@ -277,44 +264,87 @@ class PartitionedController:
             replaced by the centroid (not modified in place).
         pixels : ndarray, shape (n, 2)
             Every point's pixel, px, in the order of ``targets.points_d``.
-        depth : ndarray, shape (n,)
-            Their depths, m: not used (uncalibrated), taken for the common interface.
+        depth : ndarray, shape (n,), or None
+            Their depths, m (the calibrated law needs them; the uncalibrated one does not).
         visible : ndarray of bool, shape (n,)
         """
-        op = self.cfg.partitioned
         zc = np.array(z, float)
         dt = 0.0 if self.t_prev is None else t - self.t_prev
         self.t_prev = t
         if bool(np.all(visible)):
             zc[12:14] = np.mean(pixels, axis=0)
             zc[14] = 1.0
-            ok, sc, delta, t0, t1, psi_rate, z_rate = outer_rates(
-                np.ascontiguousarray(pixels, dtype=float), self.points_d, self.n3_hat(), zc[6:9],
-                op.height_hat_m, op.k_psi, op.k_z, op.yaw_rate_max, op.climb_rate_max)
-            if ok:
-                self.fit = (sc, delta, np.array([t0, t1]))
-                prm = self.inner._prm
-                prm[P_PSI_BAR] += psi_rate * dt
-                prm[P_Z_BAR] += z_rate * dt
+            self._outer(dt, zc, pixels, depth)
         else:
+            self._hold()
             zc[12] = zc[13] = math.nan
             zc[14] = 0.0
         return self.inner.step_packed(t, zc)
+
+    def _move_targets(self, psi_rate: float, z_rate: float, dt: float) -> None:
+        """Advance the yaw and height targets at psi_rate rad/s and z_rate m/s over dt s."""
+        prm = self.inner._prm
+        prm[P_PSI_BAR] += psi_rate * dt
+        prm[P_Z_BAR] += z_rate * dt
+
+    def _outer(self, dt: float, z: np.ndarray, pixels: np.ndarray, depth) -> None:
+        raise NotImplementedError
+
+    def _hold(self) -> None:
+        """A point out of view: the targets stay where they are."""
 
     def trace(self):
         """The inner law's per-step diagnostics (theta_hat_norm, e_norm, e1_u, e1_v)."""
         return self.inner.trace()
 
     def diagnostics(self) -> dict:
-        """The inner law's diagnostics plus the moving targets and the last fit."""
+        """The inner law's diagnostics plus the moving targets."""
         out = self.inner.diagnostics()
         out.update(z_bar=self.z_bar, psi_bar=self.psi_bar)
+        return out
+
+
+class PartitionedController(_PointsLaw):
+    """Variant "partitioned": several ground points, yaw and height from the image.
+
+    Parameters
+    ----------
+    cfg : controller.ControllerConfig
+        ``targets.points_d`` (n, 2) px, n >= 2: the desired image of the points, in the FMU's
+        point order; ``partitioned`` (PartitionedOptions) the outer loops' gains and bounds; the
+        rest as for "robust" (``theta0``: the estimate, from which N3-hat comes).
+    """
+
+    def reset(self) -> None:
+        """Back to t = 0; the inner law servoes the desired centroid."""
+        super().reset()
+        prm = self.inner._prm
+        prm[P_YD_U], prm[P_YD_V] = self.points_d.mean(axis=0)
+        self.fit: tuple[float, float, np.ndarray] | None = None   # the last (s, delta, t)
+
+    def n3_hat(self) -> np.ndarray:
+        """N3-hat (3, 3): the first three columns of the estimated projection matrix."""
+        return np.ascontiguousarray(cm.to39(self.inner.theta)[27:].reshape(3, 4)[:, :3])
+
+    def _outer(self, dt, z, pixels, depth) -> None:
+        """The similarity of the point sets moves the targets (depth not used: uncalibrated)."""
+        op = self.cfg.partitioned
+        ok, sc, delta, t0, t1, psi_rate, z_rate = outer_rates(
+            np.ascontiguousarray(pixels, dtype=float), self.points_d, self.n3_hat(), z[6:9],
+            op.height_hat_m, op.k_psi, op.k_z, op.yaw_rate_max, op.climb_rate_max)
+        if ok:
+            self.fit = (sc, delta, np.array([t0, t1]))
+            self._move_targets(psi_rate, z_rate, dt)
+
+    def diagnostics(self) -> dict:
+        """The inner law's diagnostics plus the moving targets and the last fit."""
+        out = super().diagnostics()
         if self.fit is not None:
             out.update(scale=self.fit[0], yaw_error=self.fit[1], translation=self.fit[2].copy())
         return out
 
 
-class CalibratedPointsController:
+class CalibratedPointsController(_PointsLaw):
     """Variant "ibvs-calibrated-points": the classical calibrated IBVS baseline for several points.
 
     The stacked interaction matrix with the true intrinsics, mount and each point's true depth
@@ -331,54 +361,27 @@ class CalibratedPointsController:
     """
 
     def __init__(self, cfg):
-        pts = cfg.targets.points_d
-        if pts is None or len(pts) < 2:
-            raise ValueError("variant 'ibvs-calibrated-points' needs targets.points_d with at least 2 points")
         if cfg.true_camera is None:
             raise ValueError("variant 'ibvs-calibrated-points' needs the true camera")
-        self.cfg = cfg
-        self.points_d = np.asarray(pts, float)
         self.cam = cfg.true_camera
-        self.inner = RobustController(cfg)
-        self.reset()
+        super().__init__(cfg)
 
     def reset(self) -> None:
-        """Back to t = 0."""
-        self.inner.reset()
+        """Back to t = 0; the inner chain takes its velocity reference from this law."""
+        super().reset()
         self.inner._rprm[Q_EXTERNAL] = 1.0
-        self.t_prev: float | None = None
 
-    theta = PartitionedController.theta
-    z_bar = PartitionedController.z_bar
-    psi_bar = PartitionedController.psi_bar
-    trace = PartitionedController.trace
-
-    def step_points(self, t: float, z: np.ndarray, pixels: np.ndarray, depth: np.ndarray,
-                    visible: np.ndarray) -> Command:
-        """One control period (arguments as PartitionedController.step_points; ``depth`` (n,) m
-        is used: the calibrated law needs each point's depth)."""
+    def _outer(self, dt, z, pixels, depth) -> None:
         op, cam = self.cfg.partitioned, self.cam
-        dt = 0.0 if self.t_prev is None else t - self.t_prev
-        self.t_prev = t
-        zc = np.array(z, float)
-        rs, prm = self.inner._rs, self.inner._prm
-        if bool(np.all(visible)):
-            R = euler_to_R(z[6], z[7], z[8])
-            v, w = ibvs_vehicle_command(pixels, self.points_d, depth, cam.a_u, cam.a_v, cam.u0, cam.v0,
-                                        cam.Rc, cam.tc, R, self.cfg.robust.k_img, dof=4)
-            rs[R_EXT_N], rs[R_EXT_E] = v[0], v[1]
-            prm[P_Z_BAR] += min(max(v[2], -op.climb_rate_max), op.climb_rate_max) * dt
-            prm[P_PSI_BAR] += min(max(w[2], -op.yaw_rate_max), op.yaw_rate_max) * dt
-            zc[12:14] = np.mean(pixels, axis=0)
-            zc[14] = 1.0
-        else:
-            rs[R_EXT_N] = rs[R_EXT_E] = 0.0
-            zc[12] = zc[13] = math.nan
-            zc[14] = 0.0
-        return self.inner.step_packed(t, zc)
+        R = euler_to_R(z[6], z[7], z[8])
+        v, w = ibvs_vehicle_command(pixels, self.points_d, depth, cam.a_u, cam.a_v, cam.u0, cam.v0,
+                                    cam.Rc, cam.tc, R, self.cfg.robust.k_img, dof=4)
+        rs = self.inner._rs
+        rs[R_EXT_N], rs[R_EXT_E] = v[0], v[1]
+        self._move_targets(min(max(w[2], -op.yaw_rate_max), op.yaw_rate_max),
+                           min(max(v[2], -op.climb_rate_max), op.climb_rate_max), dt)
 
-    def diagnostics(self) -> dict:
-        """The inner chain's diagnostics plus the moving targets."""
-        out = self.inner.diagnostics()
-        out.update(z_bar=self.z_bar, psi_bar=self.psi_bar)
-        return out
+    def _hold(self) -> None:
+        """A point out of view: zero velocity reference, the targets stay."""
+        rs = self.inner._rs
+        rs[R_EXT_N] = rs[R_EXT_E] = 0.0
