@@ -79,32 +79,27 @@ class _Loop:
         """The scenario's initial state with a fresh controller."""
         return _Snapshot(self.plant.continuous_states(), make_controller(self.cfg), 0.0)
 
-    def period(self, s: _Snapshot) -> _Snapshot:
-        """The snapshot one period later (``s`` is not changed)."""
-        ctrl = copy.deepcopy(s.ctrl)
+    def _advance(self, ctrl, t: float) -> None:
+        """One period from the plant's current state: ``ctrl`` steps in place at t."""
         p = self.plant
-        p.set_continuous_states(s.x)
         p.output_vector().take(self._idx, out=self._z)
         px, depth, vis = p.features()
-        cmd = ctrl.step_points(s.t, self._z, px, depth, vis)
+        cmd = ctrl.step_points(t, self._z, px, depth, vis)
         p.set_inputs(cmd.u, *cmd.tau)
         p.do_step(self.h)
-        return _Snapshot(p.continuous_states(), ctrl, s.t + self.h)
+
+    def period(self, s: _Snapshot) -> _Snapshot:
+        """The snapshot one period later (``s`` is not changed)."""
+        return self.run(s, self.h)
 
     def run(self, s: _Snapshot, duration_s: float) -> _Snapshot:
-        """The snapshot after ``duration_s`` (the controller advanced in place on a copy)."""
-        s = _Snapshot(s.x.copy(), copy.deepcopy(s.ctrl), s.t)
-        p = self.plant
-        p.set_continuous_states(s.x)
-        ctrl, t = s.ctrl, s.t
+        """The snapshot after ``duration_s`` (``s`` is not changed: its controller is copied)."""
+        ctrl, t = copy.deepcopy(s.ctrl), s.t
+        self.plant.set_continuous_states(s.x)
         for _ in range(int(round(duration_s / self.h))):
-            p.output_vector().take(self._idx, out=self._z)
-            px, depth, vis = p.features()
-            cmd = ctrl.step_points(t, self._z, px, depth, vis)
-            p.set_inputs(cmd.u, *cmd.tau)
-            p.do_step(self.h)
+            self._advance(ctrl, t)
             t += self.h
-        return _Snapshot(p.continuous_states(), ctrl, t)
+        return _Snapshot(self.plant.continuous_states(), ctrl, t)
 
 
 def _ctrl_vec(ctrl) -> np.ndarray:
