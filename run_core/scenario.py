@@ -32,6 +32,7 @@ from controller import (
     VehicleModel,
 )
 from controller.backstepping import euler_to_R
+from controller.camera_model import project
 from controller.scenario_camera import Camera, initial_theta
 from fmu_plant import PARAMETER_DEFAULTS
 from fmu_plant.variables import FEATURE_POSITION_NAMES
@@ -147,8 +148,8 @@ def goal_image(camera: Camera, points: np.ndarray, goal, image_size: tuple[float
     R, xi, N = euler_to_R(0.0, 0.0, psi), np.array([x, y, z]), camera.N()
     pixels = []
     for k, pt in enumerate(points, start=1):
-        h = N @ np.append(R.T @ (pt - xi), 1.0)
-        u, v = h[:2] / h[2] if h[2] > 0 else (math.nan, math.nan)
+        pixel, depth = project(N, pt, R, xi)
+        u, v = pixel if depth > 0 else (math.nan, math.nan)
         if not (0 <= u < image_size[0] and 0 <= v < image_size[1]):
             where = f"{source}: " if source else ""
             raise ScenarioError(f"{where}targets.goal: feature point {k} is not in the image from the goal "
