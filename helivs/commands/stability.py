@@ -43,7 +43,8 @@ def add_parser(sub) -> None:
                "  helivs stability paper-true --json s.json --plots figs/\n"
                "  helivs stability paper --estimate 1.3 --no-cross-check\n"
                "  helivs stability paper --fmi 3           # the FMI 3.0 FMU\n"
-               "  helivs stability partitioned             # several points: the whole loop at once\n\n"
+               "  helivs stability partitioned             # several points: the whole loop at once,\n"
+               "                                           # its margins at the plant input\n\n"
                "Exit status: the table of `helivs --help` (0 = the sampled closed loop is\n"
                "stable and every cross-check agrees, 1 otherwise).  See docs/stability.md.")
     p.add_argument("scenario", nargs="?", default="paper",
@@ -120,9 +121,13 @@ def _run_points(args: argparse.Namespace, scenario) -> int:
         prepare_out_dir(Path(args.json).parent, "--json", marker=False, allow_existing=True)
     say = None if args.quiet else phase_printer("stability")
     r = analyse_points(scenario, fmu_path=fmu_for(args), check_s=args.cross_check_duration + 10.0,
+                       delay_check_s=0.0 if args.no_cross_check else args.cross_check_duration + 10.0,
                        progress=say)
     print(points_summary_text(r))
     if args.json:
         write_json(args.json, points_json(r))
         print(f"JSON written to {args.json}")
-    return 0 if r["stable"] and r["cross_check"]["agrees"] else 1
+    checks = [r["cross_check"]["agrees"]]
+    if r.get("margins") and r["margins"].get("delay_check"):
+        checks.append(r["margins"]["delay_check"]["agrees"])
+    return 0 if r["stable"] and all(checks) else 1
