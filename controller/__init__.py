@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 from .config import (
+    STACKED_VARIANTS,
     VARIANTS,
     ControllerConfig,
     EstimatorOptions,
@@ -16,6 +17,7 @@ from .config import (
     VehicleModel,
 )
 from .paper import PaperController
+from .paper_points import PaperPointsController
 from .partitioned import CalibratedPointsController, PartitionedController
 
 #: the variants that are given the true camera (the baselines)
@@ -23,7 +25,7 @@ CALIBRATED = ("ibvs-calibrated", "ibvs-calibrated-points")
 from .robust import RobustController
 from .types import Command, Measurement
 
-__all__ = ["make_controller", "ControllerConfig", "EstimatorOptions", "Gains", "PartitionedOptions", "RobustOptions",
+__all__ = ["make_controller", "STACKED_VARIANTS", "ControllerConfig", "EstimatorOptions", "Gains", "PartitionedOptions", "RobustOptions",
            "Targets", "VehicleModel", "VARIANTS", "Command", "Measurement"]
 
 
@@ -45,4 +47,6 @@ def make_controller(cfg: ControllerConfig):
         return PartitionedController(cfg)
     if cfg.variant == "ibvs-calibrated-points":
         return CalibratedPointsController(cfg)
+    if cfg.variant in STACKED_VARIANTS:
+        return PaperPointsController(cfg)
     return PaperController(cfg)

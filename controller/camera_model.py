@@ -15,6 +15,17 @@ Parameter layout (39 entries, 0-based indices)::
 
 The paper's 38-vector (eq. 7) is theta39 without n33 (index ``I_N33`` = 37), n33 := 1.
 
+Several points (variant "paper-points"): one camera matrix N shared by n points x_1 .. x_n, so
+the n single-point vectors theta_i are selections of one stacked vector (``27 n + 12`` entries)::
+
+    Theta[27 i + 9 k + 3 j + l] = n_kj * x_i,l    i in 0..n-1 (the 27 products of point i)
+    Theta[27 n + 4 k + j]       = n_kj            (N last, as in theta39)
+    theta_i = Theta[S_i],  S_i = points_selection(n)[i] = (27 i + 0..26, 27 n + 0..11)
+
+N comes last so that n = 1 *is* theta39 (the single-point law reproduces the paper to the bit)
+and n33 is the second-to-last entry of every layout (``points_n33(n)`` = 27 n + 10; 37 for n = 1).
+With n33 fixed the estimated vector has 27 n + 11 entries (38 for n = 1, eq. 7).
+
 Every function below is *exactly linear* in theta39.  With n33 fixed to 1 the 38-parameter forms
 are therefore affine: ``f(theta39) = F[:, FREE38] @ theta38 + F[:, I_N33] * 1``.  This is the
 offset term that docs/model.md warns about (confirmed here and in the tests): eqs. 33 and 35 as
@@ -205,3 +216,56 @@ def project(N, x, R, xi):
     """Independent pinhole projection: pixel (2,) and depth cz, from N (3, 4)."""
     h = N @ np.append(R.T @ (np.asarray(x) - np.asarray(xi)), 1.0)
     return h[:2] / h[2], float(h[2])
+
+
+# --------------------------------------------------------------------------- several points
+
+
+def points_size(n: int) -> int:
+    """Entries of the stacked Theta of n points (module docstring): 27 n + 12."""
+    return 27 * n + 12
+
+
+def points_n33(n: int) -> int:
+    """Index of n33 in the stacked Theta of n points (27 n + 10; ``I_N33`` for n = 1)."""
+    return 27 * n + 10
+
+
+def points_selection(n: int) -> np.ndarray:
+    """S (n, 39) int64: theta_i = Theta[S[i]] is point i's theta39 (module docstring)."""
+    return np.array([np.r_[27 * i + np.arange(27), 27 * n + np.arange(12)] for i in range(n)],
+                    dtype=np.int64)
+
+
+def points_free(n: int, n_params: int) -> np.ndarray:
+    """The estimated entries of Theta: all (``n_params`` = 39) or all but n33 (38)."""
+    full = points_size(n)
+    return np.arange(full) if n_params == 39 else np.array([i for i in range(full) if i != points_n33(n)])
+
+
+def theta_points_from_N(N: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Theta (27 n + 12,) from N (3, 4) and the points X (n, 3) NED, m."""
+    X = np.asarray(X, float).reshape(-1, 3)
+    return np.concatenate([theta_from_N(N, x)[:27] for x in X] + [np.asarray(N, float).ravel()])
+
+
+def points_full(theta: np.ndarray, n: int) -> np.ndarray:
+    """The full stacked Theta (27 n + 12,) of a 27 n + 11 vector (n33 := 1 inserted) or a copy."""
+    theta = np.asarray(theta, float)
+    full = points_size(n)
+    if theta.size == full:
+        return theta.copy()
+    if theta.size != full - 1:
+        raise ValueError(f"the stacked theta of {n} points has {full - 1} or {full} entries, got {theta.size}")
+    return np.insert(theta, points_n33(n), 1.0)
+
+
+def W_points(R, xi, pixels, sel: np.ndarray) -> np.ndarray:
+    """The stacked W_j (2 n, 27 n + 12) of one image of n points: rows 2 i, 2 i + 1 are point i's
+    W (eq. 35, ``W_matrix``) scattered into Theta's columns S_i, so e_j = W_points @ Theta stacks
+    every point's e_j,i = W_j,i S_i Theta.  pixels (n, 2) px, sel = ``points_selection(n)``."""
+    n = len(sel)
+    out = np.zeros((2 * n, points_size(n)))
+    for i in range(n):
+        out[2 * i:2 * i + 2, sel[i]] = W_matrix(R, xi, pixels[i])
+    return out

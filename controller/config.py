@@ -9,9 +9,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-VARIANTS = ("paper", "paper-noadapt", "ibvs-calibrated", "robust", "partitioned", "ibvs-calibrated-points")
+VARIANTS = ("paper", "paper-noadapt", "ibvs-calibrated", "robust", "partitioned", "ibvs-calibrated-points",
+            "paper-points", "paper-points-noadapt")
 #: the variants that servo several feature points (targets.points_d; step_points)
-POINT_VARIANTS = ("partitioned", "ibvs-calibrated-points")
+POINT_VARIANTS = ("partitioned", "ibvs-calibrated-points", "paper-points", "paper-points-noadapt")
+#: the variants whose theta0 is the stacked Theta of all points (controller/paper_points.py)
+STACKED_VARIANTS = ("paper-points", "paper-points-noadapt")
 
 
 def _diag(*v):
@@ -228,7 +231,9 @@ class ControllerConfig:
 
     variant : one of VARIANTS.
     theta0 : (38,) or (39,) initial estimate theta_hat(0) (the scenario builds it; see
-        scenario_camera.initial_theta).  Ignored by "ibvs-calibrated".
+        scenario_camera.initial_theta).  Ignored by "ibvs-calibrated".  STACKED_VARIANTS: the
+        stacked Theta of the n points, (27 n + 11,) or (27 n + 12,) (camera_model, "Several
+        points"; scenario_camera.initial_theta_points).
     true_camera : scenario_camera.Camera, ONLY for "ibvs-calibrated" and "ibvs-calibrated-points"
         (make_controller refuses it for every other variant, so no other controller can see the
         true camera).

@@ -86,20 +86,25 @@ class ImageStore:
     """Stored images t_j (eq. 35) as Gram matrices of W_j (2, 39).
 
     policy "first": keep the first n images, one every ``period`` s; "sliding": the latest n.
+    Several points (variant "paper-points"): ``regressor(R, xi, pixels)`` gives the stacked W_j
+    (2 n, size) of all points (camera_model.W_points) and K5 is block-diagonal (2 n, 2 n), so
+    H = sum_j sum_i S_i^T W_ji^T K5 W_ji S_i.  Default: one point, camera_model.W_matrix, 39.
     """
 
-    def __init__(self, K5, n: int, period: float, policy: str):
+    def __init__(self, K5, n: int, period: float, policy: str, regressor=None, size: int = 39):
         if policy not in ("first", "sliding"):
             raise ValueError(f"unknown image policy {policy!r}")
         self.K5 = np.asarray(K5, float)
         self.n, self.period, self.policy = int(n), float(period), policy
+        self.regressor = regressor or cm.W_matrix
+        self.size = int(size)
         self.reset()
 
     def reset(self):
         self.Ws: list[np.ndarray] = []
         self.times: list[float] = []
-        self.H = np.zeros((39, 39))                    # sum W^T K5 W
-        self.G = np.zeros((39, 39))                    # sum W^T W (for |e|)
+        self.H = np.zeros((self.size, self.size))      # sum W^T K5 W
+        self.G = np.zeros((self.size, self.size))      # sum W^T W (for |e|)
         self.t_next: float | None = None
         self.version = 0
 
@@ -124,7 +129,7 @@ class ImageStore:
             self.times.pop(0)
             self.H -= W0.T @ self.K5 @ W0
             self.G -= W0.T @ W0
-        W = cm.W_matrix(R, xi, y)
+        W = self.regressor(R, xi, y)
         self.Ws.append(W)
         self.times.append(t)
         self.H += W.T @ self.K5 @ W

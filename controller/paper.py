@@ -87,7 +87,8 @@ def integrate_theta(dt, st, prm, theta, rhs, Linv, H, Minv):
             acc += Minv[i, j] * b[j]
         theta[i] = acc
     if prm[P_N38] != 0.0:
-        theta[cm.I_N33] = 1.0                                    # exact (row is e_33 up to rounding)
+        theta[n - 2] = 1.0     # n33 exact (its row is e_33 up to rounding): N is last in theta39
+                               # (cm.I_N33 = 37) and in the stacked Theta (cm.points_n33)
 
 
 @njit
@@ -127,26 +128,80 @@ def report(out, ch, dy0, dy1, kappa, U1, U2, theta, G, W0, n_images, n38):
 
 
 @njit
+def image_terms(A, dy0, dy1, KK, R, sec):
+    """The image terms of the torque law (eqs. 31-33) for one point.
+
+    Parameters
+    ----------
+    A : ndarray, shape (2, 6)
+        A-hat of the point (eq. 6), px m per (m/s, rad/s).
+    dy0, dy1 : float
+        Its image error Dy = y - y_d (eq. 30), px.
+    KK : ndarray, shape (8, 2)
+        K1, K2, K1_rate, K2_rate stacked (PaperController._KK).
+    R : ndarray, shape (3, 3)
+        Body -> NED.
+    sec : float
+        cos(phi) sec(theta).
+
+    Returns
+    -------
+    Gk : ndarray, shape (4, 2)
+        K_i Dy for K1, K2, K1_rate, K2_rate (the estimator's weights, :func:`regressor_weights`).
+    img3 : 3-tuple
+        R A1^T K1 Dy, A1 = [A5, -A4, A3] (eq. 33), NED.
+    img_yaw : float
+        cos(phi) sec(theta) A2^T K2 Dy, A2 = A6.
+    img3r, img_yawr
+        The same with K1_rate, K2_rate (rate mode).
+    """
+    Gk = np.empty((4, 2))
+    for i in range(4):
+        for r in range(2):
+            Gk[i, r] = KK[2 * i + r, 0] * dy0 + KK[2 * i + r, 1] * dy1
+    AG = np.empty((6, 4))                            # AG[c, i] = A(:, c) . Gk[i]
+    for c in range(6):
+        for i in range(4):
+            AG[c, i] = A[0, c] * Gk[i, 0] + A[1, c] * Gk[i, 1]
+    img3 = _mv(R, (AG[4, 0], -AG[3, 0], AG[2, 0]))
+    img_yaw = sec * AG[5, 1]
+    img3r = _mv(R, (AG[4, 2], -AG[3, 2], AG[2, 2]))
+    img_yawr = sec * AG[5, 3]
+    return Gk, img3, img_yaw, img3r, img_yawr
+
+
+@njit
+def regressor_weights(Gk, h, sec_e4):
+    """Omega (2, 6), the weights on A's entries whose regressor (camera_model.functional_A) is
+    the point's Y_p^T o of eq. 37: columns A3, A4, A5 weighted by K1 Dy (x) R^T delta4 as in
+    A1 = [A5, -A4, A3], column A6 by K2 Dy cos(phi) sec(theta) eps4.  Gk : (4, 2) of
+    :func:`image_terms`; h : R^T delta4 (3-tuple); sec_e4 : cos(phi) sec(theta) eps4."""
+    Om = np.zeros((2, 6))
+    for r in range(2):
+        gr = Gk[0, r]
+        Om[r, 2], Om[r, 3], Om[r, 4] = gr * h[2], -gr * h[1], gr * h[0]
+        Om[r, 5] = Gk[1, r] * sec_e4
+    return Om
+
+
+@njit
+def add_potentials(rhs, theta, c1, dU2, ch):
+    """rhs -= (dU1 + dU2) |o|^2 (eq. 37, dU1 = c1 theta, o = [delta4; eps4]), in place."""
+    d4 = ch.d4
+    o2 = d4[0] * d4[0] + d4[1] * d4[1] + d4[2] * d4[2] + ch.e4 * ch.e4   # |o|^2
+    for i in range(theta.size):
+        rhs[i] = rhs[i] - c1 * theta[i] * o2 - dU2[i] * o2
+
+
+@njit
 def paper_step(t, z, st, prm, KK, I, Pinv, theta, rhs, Linv, H, Minv, G, W0, out):
     """One control period of the paper's law (eqs. 8-37): integrate to t, write the command for
     [t, t+h) and the diagnostics into ``out``; updates st, theta, rhs (Minv: its cache)."""
     xi, v, euler, w, y, R = advance(t, z, st, prm, theta, rhs, Linv, H, Minv)
     A = cm._interaction_matrix(theta, R, xi, y)                  # A-hat (eq. 6)
     dy0, dy1 = y[0] - prm[P_YD_U], y[1] - prm[P_YD_V]            # eq. 30
-    # G[i] = K_i Dy for K1, K2, K1_rate, K2_rate; AG[c, i] = A(:, c) . G[i]
-    Gk = np.empty((4, 2))
-    for i in range(4):
-        for r in range(2):
-            Gk[i, r] = KK[2 * i + r, 0] * dy0 + KK[2 * i + r, 1] * dy1
-    AG = np.empty((6, 4))
-    for c in range(6):
-        for i in range(4):
-            AG[c, i] = A[0, c] * Gk[i, 0] + A[1, c] * Gk[i, 1]
     sec = math.cos(euler[0]) / math.cos(euler[1])
-    img3 = _mv(R, (AG[4, 0], -AG[3, 0], AG[2, 0]))   # R A1^T K1 Dy, A1 = [A5, -A4, A3] (eq. 33)
-    img_yaw = sec * AG[5, 1]                         # cos(phi) sec(theta) A2^T K2 Dy, A2 = A6
-    img3r = _mv(R, (AG[4, 2], -AG[3, 2], AG[2, 2]))  # rate-mode image terms (K1_rate, K2_rate)
-    img_yawr = sec * AG[5, 3]
+    Gk, img3, img_yaw, img3r, img_yawr = image_terms(A, dy0, dy1, KK, R, sec)
     adapt = prm[P_ADAPT] != 0.0
     kappa = U1 = U2 = c1 = n2 = 0.0
     dU2 = np.zeros(theta.size)
@@ -168,16 +223,8 @@ def paper_step(t, z, st, prm, KK, I, Pinv, theta, rhs, Linv, H, Minv, G, W0, out
         st[S_DU] = du_d
     if adapt:                                        # explicit part of eq. 37 on theta39
         h = _mtv(R, ch.d4)                           # R^T delta4
-        Om = np.zeros((2, 6))                        # weights on A: cols A3, A4, A5, A6
-        for r in range(2):
-            gr = Gk[0, r]
-            Om[r, 2], Om[r, 3], Om[r, 4] = gr * h[2], -gr * h[1], gr * h[0]
-            Om[r, 5] = Gk[1, r] * (sec * ch.e4)
-        rhs[:] = cm._functional_A(Om, R, xi, y)      # Y_p^T o (eq. 37), sign: -(-)
-        d4 = ch.d4
-        o2 = d4[0] * d4[0] + d4[1] * d4[1] + d4[2] * d4[2] + ch.e4 * ch.e4   # |o|^2
-        for i in range(theta.size):
-            rhs[i] = rhs[i] - c1 * theta[i] * o2 - dU2[i] * o2
+        rhs[:] = cm._functional_A(regressor_weights(Gk, h, sec * ch.e4), R, xi, y)   # Y_p^T o (eq. 37), sign: -(-)
+        add_potentials(rhs, theta, c1, dU2, ch)
         st[S_HAVE_RHS] = 1.0
     out[O_U] = st[S_U]
     out[O_TAU_X], out[O_TAU_Y], out[O_TAU_Z] = tau
@@ -200,20 +247,7 @@ class PaperController:
         self._I = np.ascontiguousarray(veh.I, dtype=float)
         self._Pinv = np.linalg.inv(veh.P)
         self._KK = np.ascontiguousarray(np.vstack([g.K1, g.K2, g.K1_rate, g.K2_rate]), float)   # (8, 2)
-        if cfg.variant == "ibvs-calibrated":
-            cam = cfg.true_camera
-            if cam is None:
-                raise ValueError("ibvs-calibrated needs cfg.true_camera")
-            theta0_39 = cm.theta_from_N(cam.N(True), cam.feature)
-            adapt = False
-        else:
-            if cfg.theta0 is None:
-                raise ValueError(f"variant {cfg.variant!r} needs cfg.theta0")
-            theta0_39 = cm.to39(cfg.theta0)
-            adapt = cfg.variant == "paper"
-            if np.asarray(cfg.theta0).size != eo.n_params:
-                raise ValueError(f"theta0 has {np.asarray(cfg.theta0).size} entries but "
-                                 f"estimator.n_params = {eo.n_params}")
+        theta0_39, adapt = self._initial_estimate(cfg)
         # the learning estimator (EstimatorOptions.learning) replaces eq. 37 in "paper" and
         # "robust"; the kernel then runs with adapt off and theta-hat is set by ``_learn``
         self._learner = None
@@ -222,11 +256,9 @@ class PaperController:
             adapt = False
         if eo.u2 not in ("none", "det_barrier"):
             raise ValueError(f"unknown u2 {eo.u2!r}")
-        self.n_params = np.asarray(cfg.theta0).size if cfg.theta0 is not None else 38
-        self._free = np.arange(39) if self.n_params == 39 else cm.FREE38
         self._theta0_39 = theta0_39
         self._set_Linv(est.lambda_inverse(eo, theta0_39[self._free]))
-        self.store = est.ImageStore(g.K5, eo.n_images, eo.image_period, eo.image_policy)
+        self.store = self._image_store()
         n38 = self.n_params == 38
         prm = np.zeros(N_PARAM)
         prm[[P_M, P_G, P_C1, P_C2]] = veh.m, veh.g, veh.c1, veh.c2
@@ -238,6 +270,32 @@ class PaperController:
             eo.integrator != "euler", n38)
         self._prm = prm
         self.reset()
+
+    def _initial_estimate(self, cfg: ControllerConfig) -> tuple[np.ndarray, bool]:
+        """theta-hat(0) as the full vector the kernel runs on (theta39) and whether eq. 37
+        adapts it; sets ``n_params`` and ``_free`` (the estimated entries)."""
+        if cfg.variant == "ibvs-calibrated":
+            cam = cfg.true_camera
+            if cam is None:
+                raise ValueError("ibvs-calibrated needs cfg.true_camera")
+            theta0_39 = cm.theta_from_N(cam.N(True), cam.feature)
+            adapt = False
+        else:
+            if cfg.theta0 is None:
+                raise ValueError(f"variant {cfg.variant!r} needs cfg.theta0")
+            theta0_39 = cm.to39(cfg.theta0)
+            adapt = cfg.variant == "paper"
+            if np.asarray(cfg.theta0).size != cfg.estimator.n_params:
+                raise ValueError(f"theta0 has {np.asarray(cfg.theta0).size} entries but "
+                                 f"estimator.n_params = {cfg.estimator.n_params}")
+        self.n_params = np.asarray(cfg.theta0).size if cfg.theta0 is not None else 38
+        self._free = np.arange(39) if self.n_params == 39 else cm.FREE38
+        return theta0_39, adapt
+
+    def _image_store(self) -> est.ImageStore:
+        """The stored images of eq. 35 (one point: W_j (2, 39))."""
+        eo = self.cfg.estimator
+        return est.ImageStore(self.cfg.gains.K5, eo.n_images, eo.image_period, eo.image_policy)
 
     @property
     def adapt(self) -> bool:
@@ -255,11 +313,12 @@ class PaperController:
         self._st = np.full(N_STATE, math.nan)
         self._st[[S_U, S_DU, S_DDU, S_HAVE_RHS, S_LOST, S_N_IMAGES]] = (
             self.cfg.vehicle.m * self.cfg.vehicle.g, 0, 0, 0, 0, 0)
-        self._rhs = np.zeros(39)                # explicit part of Lambda theta' (39,)
-        self._Minv = np.zeros((39, 39))
+        n = self.theta.size                     # 39 (one point; the stacked Theta: more)
+        self._rhs = np.zeros(n)                 # explicit part of Lambda theta' (n,)
+        self._Minv = np.zeros((n, n))
         self._z = np.zeros(15)
         self._out = np.full(N_OUT, math.nan)
-        self._W0 = np.zeros((2, 39))
+        self._W0 = np.zeros((2, n))
         self.store.reset()
         if self._learner is not None:
             self._learner.reset()
@@ -270,7 +329,7 @@ class PaperController:
     def _set_Linv(self, linv_free):
         """Diagonal of Lambda^-1 on the full 39-vector; 0 on n33 when it is fixed (38 params),
         so every update runs on theta39 without index gymnastics and n33 stays exactly 1."""
-        self._Linv = np.zeros(39)
+        self._Linv = np.zeros(self._theta0_39.size)
         self._Linv[self._free] = linv_free
 
     u = property(lambda s: s._st[S_U], lambda s, x: s._st.__setitem__(S_U, x),
@@ -288,15 +347,22 @@ class PaperController:
         """Store the measured image at t if one is due (eq. 35), after the step's law: it enters
         theta-hat's update from the next period on (the implicit update's cache is dropped) and
         the trace of this one."""
-        if self.adapt and z[14] >= 0.5 and self.store.due(t):
+        if self.adapt and self.store.due(t):
+            y = self._image_pixels(z)
+            if y is None:
+                return
             R = euler_to_R(z[6], z[7], z[8])
-            if self.store.maybe_store(t, R, z[0:3].copy(), z[12:14].copy()):
+            if self.store.maybe_store(t, R, z[0:3].copy(), y):
                 self._st[S_MINV_DT] = math.nan
                 self._st[S_N_IMAGES] = len(self.store.Ws)
-                self._W0[:] = self.store.Ws[0]
+                self._W0[:] = self.store.Ws[0][:2]
                 e1 = self._W0 @ self.theta
                 self._out[O_E_NORM] = self.store.e_norm(self.theta)
                 self._out[O_E1_U], self._out[O_E1_V] = e1
+
+    def _image_pixels(self, z):
+        """The pixel an image would store (2,), px, or None while the feature is out of view."""
+        return z[12:14].copy() if z[14] >= 0.5 else None
 
     def _learn(self, t: float, z) -> None:
         """The learning estimator (EstimatorOptions.learning): add the measurement at t to the

@@ -218,18 +218,27 @@ def outer_rates(pixels, points_d, n3, euler, height_hat_m, k_psi, k_z, yaw_rate_
 
 
 class _PointsLaw:
-    """What the several-point laws share: the robust variant as the inner chain, the desired
-    image, the moving height and yaw targets and the step on n points (the centroid to the inner
-    law; all points in view: :meth:`_outer` moves the targets, else :meth:`_hold`)."""
+    """What the several-point laws share: an inner chain (by default the robust variant, fed the
+    centroid: :meth:`_inner_step`), the desired image, the moving height and yaw targets (the
+    inner law's ``_prm[P_Z_BAR]``, ``_prm[P_PSI_BAR]``) and the step on n points (all points in
+    view: :meth:`_outer` moves the targets, else :meth:`_hold`)."""
+
+    #: the fewest points the law takes (the similarity of the outer step needs two)
+    min_points = 2
 
     def __init__(self, cfg):
         pts = cfg.targets.points_d
-        if pts is None or len(pts) < 2:
-            raise ValueError(f"variant {cfg.variant!r} needs targets.points_d with at least 2 points")
+        if pts is None or len(pts) < self.min_points:
+            raise ValueError(f"variant {cfg.variant!r} needs targets.points_d with at least "
+                             f"{self.min_points} points")
         self.cfg = cfg
         self.points_d = np.asarray(pts, float)
-        self.inner = RobustController(cfg)
+        self.inner = self._make_inner(cfg)
         self.reset()
+
+    def _make_inner(self, cfg):
+        """The inner chain: the robust variant."""
+        return RobustController(cfg)
 
     def reset(self) -> None:
         """Back to t = 0: the inner law's state and the targets of the configuration."""
@@ -260,23 +269,29 @@ class _PointsLaw:
         t : float
             Time, s.
         z : ndarray, shape (15,)
-            The packed measurement (controller.types.MEASUREMENT_LAYOUT); its pixel entries are
-            replaced by the centroid (not modified in place).
+            The packed measurement (controller.types.MEASUREMENT_LAYOUT); the inner law's input
+            is built from it (:meth:`_inner_step`; not modified in place).
         pixels : ndarray, shape (n, 2)
             Every point's pixel, px, in the order of ``targets.points_d``.
         depth : ndarray, shape (n,), or None
             Their depths, m (the calibrated law needs them; the uncalibrated one does not).
         visible : ndarray of bool, shape (n,)
         """
-        zc = np.array(z, float)
         dt = 0.0 if self.t_prev is None else t - self.t_prev
         self.t_prev = t
         if bool(np.all(visible)):
-            zc[12:14] = np.mean(pixels, axis=0)
-            zc[14] = 1.0
-            self._outer(dt, zc, pixels, depth)
+            self._outer(dt, z, pixels, depth)
         else:
             self._hold()
+        return self._inner_step(t, z, pixels, visible)
+
+    def _inner_step(self, t: float, z: np.ndarray, pixels: np.ndarray, visible: np.ndarray) -> Command:
+        """The inner law's step on the centroid of the points (no pixel while one is out of view)."""
+        zc = np.array(z, float)
+        if bool(np.all(visible)):
+            zc[12:14] = np.mean(pixels, axis=0)
+            zc[14] = 1.0
+        else:
             zc[12] = zc[13] = math.nan
             zc[14] = 0.0
         return self.inner.step_packed(t, zc)

@@ -53,16 +53,45 @@ def initial_theta(cam: Camera, kind: str = "uniform_low", frac: float = 0.3,
     Entries that are zero in theta_true (n12, n32 and their products here) stay zero.
     """
     th = theta_true(cam, n_params)
+    rng = np.random.default_rng(seed) if kind in ("random", "random_uniform") else None
+    return th * (1.0 + _relative_errors(kind, frac, rng, th.size))
+
+
+def _relative_errors(kind: str, frac: float, rng, size: int) -> np.ndarray:
+    """d (size,) of :func:`initial_theta`'s kinds, the random ones drawn from ``rng``."""
     if kind == "true":
-        d = np.zeros_like(th)
-    elif kind == "uniform_low":
-        d = np.full_like(th, -frac)
-    elif kind == "uniform_high":
-        d = np.full_like(th, frac)
-    elif kind == "random":
-        d = frac * np.random.default_rng(seed).choice([-1.0, 1.0], size=th.size)
-    elif kind == "random_uniform":
-        d = np.random.default_rng(seed).uniform(-frac, frac, size=th.size)
-    else:
-        raise ValueError(f"unknown initial estimate kind {kind!r}")
-    return th * (1.0 + d)
+        return np.zeros(size)
+    if kind == "uniform_low":
+        return np.full(size, -frac)
+    if kind == "uniform_high":
+        return np.full(size, frac)
+    if kind == "random":
+        return frac * rng.choice([-1.0, 1.0], size=size)
+    if kind == "random_uniform":
+        return rng.uniform(-frac, frac, size=size)
+    raise ValueError(f"unknown initial estimate kind {kind!r}")
+
+
+def initial_theta_points(cam: Camera, points: np.ndarray, kind: str = "uniform_low", frac: float = 0.3,
+                         seed: int | None = None, n_params: int = 38) -> np.ndarray:
+    """The stacked initial estimate Theta0 (27 n + 11,) or (27 n + 12,) of n points sharing the
+    camera (camera_model, "Several points"): Theta_true * (1 + d), per estimated component.
+
+    The first point's theta (products of point 1 and N) draws its d exactly as
+    :func:`initial_theta` does with the same seed (so its N-hat is the single-point scenario's),
+    the products of points 2 .. n draw theirs next from the same generator.
+
+    points : (n, 3) NED, m (``cam.feature`` is not used); kind, frac, seed, n_params as for
+    :func:`initial_theta`.
+    """
+    points = np.asarray(points, float).reshape(-1, 3)
+    n = len(points)
+    N = cam.N(True)
+    th1 = cm.reduce(cm.theta_from_N(N, points[0]), n_params)           # (38,) or (39,)
+    rest = cm.theta_points_from_N(N, points[1:])[:27 * (n - 1)]          # products of points 2..n
+    rng = np.random.default_rng(seed) if kind in ("random", "random_uniform") else None
+    d1, d2 = (_relative_errors(kind, frac, rng, m) for m in (th1.size, rest.size))
+    th1, rest = th1 * (1.0 + d1), rest * (1.0 + d2)
+    th1_39 = cm.to39(th1) if n_params == 38 else th1
+    full = np.concatenate([th1_39[:27], rest, th1_39[27:]])
+    return full if n_params == 39 else np.delete(full, cm.points_n33(n))

@@ -24,6 +24,7 @@ from controller.types import MEASUREMENT_LAYOUT, Command, Measurement
 from fmu_plant import FMUError, Plant, ensure_fmu, fmi_version_of
 from run_core.plots import write_points_figure
 from run_core.results import STATE_COLUMNS, RunRecorder
+from run_core.scenario import feature_points
 
 #: Attitude beyond which a run is declared diverged (rad): the backstepping needs |phi|, |theta| < pi/2.
 ATTITUDE_LIMIT_RAD = math.radians(60.0)
@@ -213,17 +214,23 @@ class PointsTrack:
         return out
 
 
-def estimate_quality(theta_hat, camera) -> dict:
+def estimate_quality(theta_hat, camera, points=None) -> dict:
     """How far an estimate theta-hat is from the scenario's TRUE camera (the scenario's side: the
-    controller never sees this): ``angle_deg`` between theta-hat and theta_true over the 38
-    estimated entries, up to scale (the issue's metric), and ``rel_error`` |theta-hat -
-    theta_true| / |theta_true| (n33 = 1 fixed, so the scale counts).
+    controller never sees this): ``angle_deg`` between theta-hat and theta_true over the
+    estimated entries (38 for one point), up to scale (the issue's metric), and ``rel_error``
+    |theta-hat - theta_true| / |theta_true| (n33 = 1 fixed, so the scale counts).
 
-    theta_hat : (38,) or (39,); camera : controller.scenario_camera.Camera.
+    theta_hat : (38,) or (39,), or the stacked Theta of n points (27 n + 11,) or (27 n + 12,)
+    (camera_model, "Several points"); camera : controller.scenario_camera.Camera; points :
+    (n, 3) NED m, the true points of a stacked Theta (default: the camera's feature).
     """
-    tt = cm.theta_from_N(camera.N(True), camera.feature)[cm.FREE38]
-    th = cm.to39(theta_hat)
-    th = (th / th[cm.I_N33])[cm.FREE38]
+    theta_hat = np.asarray(theta_hat, float)
+    n = (theta_hat.size - 11) // 27
+    free, i33 = cm.points_free(n, 38), cm.points_n33(n)
+    pts = camera.feature[None] if points is None else points
+    tt = cm.theta_points_from_N(camera.N(True), pts)[free]
+    th = cm.points_full(theta_hat, n)
+    th = (th / th[i33])[free]
     c = abs(float(th @ tt)) / (float(np.linalg.norm(th)) * float(np.linalg.norm(tt)))
     return {"angle_deg": math.degrees(math.acos(min(1.0, c))),
             "rel_error": float(np.linalg.norm(th - tt) / np.linalg.norm(tt))}
@@ -266,7 +273,8 @@ def run_direct(scenario, out_dir: str | Path, progress=None, *, fmu_path: str | 
     rec = RunRecorder(out_dir, scenario.targets, trajectory=trajectory)
     noise = PixelNoise(scenario.pixel_noise_px, scenario.pixel_noise_seed)
     ctrl = make_controller(scenario.controller_cfg)
-    q0 = estimate_quality(ctrl.theta, scenario.camera)
+    true_points = feature_points(scenario.plant_params) if ctrl.theta.size > 39 else None
+    q0 = estimate_quality(ctrl.theta, scenario.camera, true_points)
     diverged, reason = False, "completed"
     wall0 = time.perf_counter()
     every = steps_per_second(h)
@@ -331,7 +339,7 @@ def run_direct(scenario, out_dir: str | Path, progress=None, *, fmu_path: str | 
     extra = {"transport": "direct", "input_delay_s": delay_steps * h, "pixel_noise_px": noise.sigma, "wall_time_s": time.perf_counter() - wall0,
              "scenario": scenario.name, "controller_variant": scenario.controller_cfg.variant,
              "fmi_version": fmi_version, **view.summary(), **(points.summary() if points is not None else {})}
-    q1 = estimate_quality(ctrl.theta, scenario.camera)
+    q1 = estimate_quality(ctrl.theta, scenario.camera, true_points)
     extra.update(theta_angle_start_deg=q0["angle_deg"], theta_angle_end_deg=q1["angle_deg"],
                  theta_rel_error_start=q0["rel_error"], theta_rel_error_end=q1["rel_error"])
     summary = rec.finish(diverged, reason, extra, plots=plots)

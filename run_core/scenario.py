@@ -23,6 +23,7 @@ import numpy as np
 
 from controller import (
     CALIBRATED,
+    STACKED_VARIANTS,
     ControllerConfig,
     EstimatorOptions,
     Gains,
@@ -33,7 +34,7 @@ from controller import (
 )
 from controller.backstepping import euler_to_R
 from controller.camera_model import project
-from controller.scenario_camera import Camera, initial_theta
+from controller.scenario_camera import Camera, initial_theta, initial_theta_points
 from fmu_plant import PARAMETER_DEFAULTS
 from fmu_plant.variables import FEATURE_POSITION_NAMES
 from run_core import results
@@ -199,9 +200,12 @@ def build_scenario(doc: dict, source: str = "") -> Scenario:
     vehicle = VehicleModel(m=plant["m"], g=plant["g"], I=np.diag([plant["Ixx"], plant["Iyy"], plant["Izz"]]),
                            l1=plant["l1"], l2=plant["l2"], l3=plant["l3"], c1=plant["c1"], c2=plant["c2"])
     est = doc.get("estimate", {})
-    theta0 = initial_theta(estimate_camera(camera, est), kind=est.get("error", "true"),
-                           frac=float(est.get("magnitude", 0.3)), seed=est.get("seed"),
-                           n_params=estimator.n_params)
+    kw = dict(kind=est.get("error", "true"), frac=float(est.get("magnitude", 0.3)), seed=est.get("seed"),
+              n_params=estimator.n_params)
+    if variant in STACKED_VARIANTS:          # one shared camera, every point's products
+        theta0 = initial_theta_points(estimate_camera(camera, est), feature_points(plant), **kw)
+    else:
+        theta0 = initial_theta(estimate_camera(camera, est), **kw)
     cfg = ControllerConfig(variant=variant, mode=mode, theta0=theta0,
                            true_camera=camera if variant in CALIBRATED else None,
                            vehicle=vehicle, targets=targets, gains=_gains(ctl),
