@@ -12,7 +12,12 @@ State (:data:`STATE_LABELS`, 29): the plant's 12 (NED position m and velocity m/
 attitude error of the quaternion chart rad, body rates rad/s) and the controller's 17: thrust u
 N and its rate u' N/s and u'' N/s^2 (held over a period), the robust reference filter's rows
 r_f, r_f', r_f'', r_f''' (NED, m/s and derivatives), and the moving targets z_bar m and psi_bar
-rad. The robust law's learned Jacobian is frozen at its theta-hat value (``learn_jacobian`` off,
+rad. The paper-points variants (controller/paper_points.py) have no reference filter: their
+state is the plant's 12 and u, u', u'', z_bar, psi_bar (:data:`STACKED_STATE_LABELS`, 17), and
+they are analysed **frozen** ("paper-points-noadapt", Theta-hat held at theta0): with eq. 37 on,
+the 119 entries of Theta-hat would be states too, most of them unobservable from the hover at the
+goal (an eigenvalue 1 per direction the stored images do not excite), so the linearisation would
+say "marginal" about the estimator rather than anything about the loop. The robust law's learned Jacobian is frozen at its theta-hat value (``learn_jacobian`` off,
 as stability.controller_lin.frozen_config does for the single point: at rest the RLS makes no
 update); its PI integral and tilt tracking are off in the several-point scenario.
 
@@ -31,7 +36,7 @@ import time
 import numpy as np
 
 from controller import make_controller
-from controller.config import POINT_VARIANTS
+from controller.config import POINT_VARIANTS, STACKED_VARIANTS
 from controller.paper import P_PSI_BAR, P_Z_BAR, S_DDU, S_DU, S_U
 from controller.types import MEASUREMENT_LAYOUT
 from fmu_plant import Plant, ensure_fmu
@@ -45,6 +50,9 @@ STATE_LABELS = PLANT_STATES + ("u", "du", "ddu") + tuple(
 #: central-difference step of each state, in its unit
 _STEPS = np.array([1e-4] * 3 + [1e-5] * 3 + [1e-6] * 3 + [1e-6] * 3 + [1e-4, 1e-4, 1e-3]
                   + [1e-6] * 12 + [1e-4, 1e-6])
+#: the closed loop's state with the paper-points law (no reference filter), and its steps
+STACKED_STATE_LABELS = PLANT_STATES + ("u", "du", "ddu", "z_bar", "psi_bar")
+_STACKED_STEPS = np.r_[_STEPS[:15], _STEPS[-2:]]
 
 
 @dataclasses.dataclass
@@ -65,6 +73,11 @@ class _Loop:
         if cfg.variant not in POINT_VARIANTS:
             raise StabilityError(f"stability.points analyses {POINT_VARIANTS}, not {cfg.variant!r}")
         self.cfg = dataclasses.replace(cfg, robust=dataclasses.replace(cfg.robust, learn_jacobian=False))
+        stacked = cfg.variant in STACKED_VARIANTS
+        if stacked:                       # analysed frozen (module docstring)
+            self.cfg = dataclasses.replace(self.cfg, variant="paper-points-noadapt")
+        self.labels = STACKED_STATE_LABELS if stacked else STATE_LABELS
+        self.steps = _STACKED_STEPS if stacked else _STEPS
         self.h = scenario.period_s
         self.plant = Plant(fmu_path or ensure_fmu(), scenario.plant_params, interface="me",
                            instance_name="stability-points")
@@ -103,17 +116,20 @@ class _Loop:
 
 
 def _ctrl_vec(ctrl) -> np.ndarray:
-    """The controller's 17 dynamic states (module docstring)."""
+    """The controller's dynamic states (module docstring): 17 with the robust chain's reference
+    filter ``_f``, 5 without (paper-points)."""
     inner = ctrl.inner
-    st, f, prm = inner._st, inner._f, inner._prm
-    return np.concatenate([[st[S_U], st[S_DU], st[S_DDU]], f.ravel(), [prm[P_Z_BAR], prm[P_PSI_BAR]]])
+    st, prm = inner._st, inner._prm
+    f = inner._f.ravel() if hasattr(inner, "_f") else np.zeros(0)
+    return np.concatenate([[st[S_U], st[S_DU], st[S_DDU]], f, [prm[P_Z_BAR], prm[P_PSI_BAR]]])
 
 
 def _set_ctrl_vec(ctrl, c: np.ndarray) -> None:
     inner = ctrl.inner
     inner._st[S_U], inner._st[S_DU], inner._st[S_DDU] = c[0], c[1], c[2]
-    inner._f[:] = c[3:15].reshape(4, 3)
-    inner._prm[P_Z_BAR], inner._prm[P_PSI_BAR] = c[15], c[16]
+    if hasattr(inner, "_f"):
+        inner._f[:] = c[3:15].reshape(4, 3)
+    inner._prm[P_Z_BAR], inner._prm[P_PSI_BAR] = c[-2], c[-1]
 
 
 def _quat_mul(a, b):
@@ -124,7 +140,7 @@ def _quat_mul(a, b):
 
 
 def _perturbed(s: _Snapshot, d: np.ndarray) -> _Snapshot:
-    """``s`` moved by d (29,) in STATE_LABELS coordinates (attitude through the chart)."""
+    """``s`` moved by d (the loop's labels) in STATE_LABELS coordinates (attitude through the chart)."""
     x = s.x.copy()
     x[0:6] += d[0:6]
     a = d[6:9]
@@ -147,16 +163,17 @@ def _coords(s: _Snapshot, ref: _Snapshot) -> np.ndarray:
 
 
 def linearize_points(loop: _Loop, eq: _Snapshot) -> np.ndarray:
-    """The sampled closed loop's A (29, 29) at ``eq`` by central differences of one period."""
+    """The sampled closed loop's A (29, 29; 17 for paper-points: ``loop.labels``) at ``eq`` by
+    central differences of one period."""
     nxt = loop.period(eq)
-    n = len(STATE_LABELS)
+    n = len(loop.labels)
     A = np.empty((n, n))
     for j in range(n):
         d = np.zeros(n)
-        d[j] = _STEPS[j]
+        d[j] = loop.steps[j]
         plus = _coords(loop.period(_perturbed(eq, d)), nxt)
         minus = _coords(loop.period(_perturbed(eq, -d)), nxt)
-        A[:, j] = (plus - minus) / (2 * _STEPS[j])
+        A[:, j] = (plus - minus) / (2 * loop.steps[j])
     return A
 
 
@@ -167,7 +184,7 @@ def analyse_points(scenario, fmu_path=None, settle_s: float = 150.0, check_s: fl
     Parameters
     ----------
     scenario : run_core.scenario.Scenario
-        variant "partitioned" or "ibvs-calibrated-points".
+        one of controller.config.POINT_VARIANTS (the paper-points variants analysed frozen).
     settle_s : float
         Simulated time the nonlinear loop runs from the scenario's start to reach the
         equilibrium, s.
@@ -190,10 +207,10 @@ def analyse_points(scenario, fmu_path=None, settle_s: float = 150.0, check_s: fl
         say(f"settling the nonlinear loop for {settle_s:g} s")
         eq = loop.run(loop.start(), settle_s)
         step = _coords(loop.period(eq), eq)
-        say(f"linearising one period ({2 * len(STATE_LABELS)} perturbed periods)")
+        say(f"linearising one period ({2 * len(loop.labels)} perturbed periods)")
         A = linearize_points(loop, eq)
         sys = _ss(A, np.zeros((len(A), 1)), np.eye(len(A)), np.zeros((len(A), 1)), loop.h,
-                  STATE_LABELS, ["none"], STATE_LABELS, "points_loop")
+                  loop.labels, ["none"], loop.labels, "points_loop")
         ms = modes(sys)
         slow = ms[0]
         # cross-check: start on the slowest mode (its real part), follow the left-eigenvector coordinate
@@ -203,7 +220,7 @@ def analyse_points(scenario, fmu_path=None, settle_s: float = 150.0, check_s: fl
         v = np.real(V[:, i])
         # sized so that no state moves more than 2000 finite-difference steps (0.2 m, 0.02 m/s,
         # 2 mrad, 0.2 N, ...): small, but far above the equilibrium's residual motion
-        scale = 2000.0 / float(np.max(np.abs(v) / _STEPS))
+        scale = 2000.0 / float(np.max(np.abs(v) / loop.steps))
         say(f"cross-check: {check_s:g} s from the slowest mode")
         s = _perturbed(eq, scale * v)
         ts, eta = [], []
@@ -225,7 +242,7 @@ def analyse_points(scenario, fmu_path=None, settle_s: float = 150.0, check_s: fl
         px, _, _ = p.features()
         rms = float(np.sqrt(np.mean(np.sum((px - scenario.targets.points_d) ** 2, axis=1))))
         return dict(
-            sys=sys, modes=ms, stable=bool(all(mo["stable"] for mo in ms)), slowest=slow["s"],
+            sys=sys, modes=ms, states=list(loop.labels), analysed_variant=loop.cfg.variant, stable=bool(all(mo["stable"] for mo in ms)), slowest=slow["s"],
             verdict=verdict(slow),
             equilibrium=dict(t_s=eq.t, position_ned_m=eq.x[0:3].tolist(), z_bar_m=float(ctrl.z_bar),
                              psi_bar_rad=float(ctrl.psi_bar), image_error_rms_px=rms,
@@ -260,5 +277,5 @@ def points_json(r: dict) -> dict:
     return dict(stable=r["stable"], slowest_1_s=c(r["slowest"]), verdict=r["verdict"],
                 modes=[dict(s_1_s=c(m["s"]), eig=c(m["eig"]), zeta=m["zeta"],
                             time_constant_s=m["time_constant_s"]) for m in r["modes"]],
-                states=list(STATE_LABELS), A=r["sys"].A.tolist(), equilibrium=r["equilibrium"],
+                states=r["states"], analysed_variant=r["analysed_variant"], A=r["sys"].A.tolist(), equilibrium=r["equilibrium"],
                 cross_check=r["cross_check"], wall_time_s=r["wall_time_s"])

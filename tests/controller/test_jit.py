@@ -18,6 +18,7 @@ _LOOP = """
 import json, sys
 import numpy as np
 from controller import make_controller
+from controller.types import pack_measurement
 from fmu_plant import Plant, ensure_fmu
 from run_core.direct import measurement_from_outputs
 from run_core.scenario import load_scenario
@@ -32,7 +33,12 @@ ctrl = make_controller(cfg)
 out = []
 with Plant(ensure_fmu(), sc.plant_params) as p:
     for k in range(500):
-        c = ctrl.step(k * 0.002, measurement_from_outputs(p.outputs(), k * 0.002))
+        m = measurement_from_outputs(p.outputs(), k * 0.002)
+        if hasattr(ctrl, "step_points"):
+            px, _, vis = p.features()
+            c = ctrl.step_points(k * 0.002, pack_measurement(m, np.empty(15)), px, None, vis)
+        else:
+            c = ctrl.step(k * 0.002, m)
         out.append([c.u, *c.tau.tolist(), *c.rates_sp.tolist(), *ctrl.trace()])
         p.set_inputs(c.u, *c.tau)
         p.do_step(0.002)
@@ -50,7 +56,7 @@ def _fly(scenario: str, variant: str, jit: bool) -> np.ndarray:
 
 @pytest.mark.parametrize("scenario, variant", [("paper", "-"), ("robust", "-"),
                                                ("paper", "ibvs-calibrated"), ("paper", "paper-noadapt"),
-                                               ("robust-learning", "-")])
+                                               ("robust-learning", "-"), ("paper-points", "-")])
 def test_compiled_and_interpreted_controllers_agree(scenario, variant):
     a, b = _fly(scenario, variant, True), _fly(scenario, variant, False)
     assert a.shape == b.shape == (500, 11)
