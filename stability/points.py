@@ -12,7 +12,12 @@ State (:data:`STATE_LABELS`, 29): the plant's 12 (NED position m and velocity m/
 attitude error of the quaternion chart rad, body rates rad/s) and the controller's 17: thrust u
 N and its rate u' N/s and u'' N/s^2 (held over a period), the robust reference filter's rows
 r_f, r_f', r_f'', r_f''' (NED, m/s and derivatives), and the moving targets z_bar m and psi_bar
-rad. The robust law's learned Jacobian is frozen at its theta-hat value (``learn_jacobian`` off,
+rad. The paper-points variants (controller/paper_points.py) have no reference filter: their
+state is the plant's 12 and u, u', u'', z_bar, psi_bar (:data:`STACKED_STATE_LABELS`, 17), and
+they are analysed **frozen** ("paper-points-noadapt", Theta-hat held at theta0): with eq. 37 on,
+the 119 entries of Theta-hat would be states too, most of them unobservable from the hover at the
+goal (an eigenvalue 1 per direction the stored images do not excite), so the linearisation would
+say "marginal" about the estimator rather than anything about the loop. The robust law's learned Jacobian is frozen at its theta-hat value (``learn_jacobian`` off,
 as stability.controller_lin.frozen_config does for the single point: at rest the RLS makes no
 update); its PI integral and tilt tracking are off in the several-point scenario.
 
@@ -32,7 +37,7 @@ import numpy as np
 from scipy.optimize import brentq
 
 from controller import make_controller
-from controller.config import POINT_VARIANTS
+from controller.config import POINT_VARIANTS, STACKED_VARIANTS
 from controller.paper import P_PSI_BAR, P_Z_BAR, S_DDU, S_DU, S_U
 from controller.types import MEASUREMENT_LAYOUT
 from fmu_plant import Plant, ensure_fmu
@@ -48,6 +53,9 @@ STATE_LABELS = PLANT_STATES + ("u", "du", "ddu") + tuple(
 #: central-difference step of each state, in its unit
 _STEPS = np.array([1e-4] * 3 + [1e-5] * 3 + [1e-6] * 3 + [1e-6] * 3 + [1e-4, 1e-4, 1e-3]
                   + [1e-6] * 12 + [1e-4, 1e-6])
+#: the closed loop's state with the paper-points law (no reference filter), and its steps
+STACKED_STATE_LABELS = PLANT_STATES + ("u", "du", "ddu", "z_bar", "psi_bar")
+_STACKED_STEPS = np.r_[_STEPS[:15], _STEPS[-2:]]
 
 
 @dataclasses.dataclass
@@ -68,6 +76,11 @@ class _Loop:
         if cfg.variant not in POINT_VARIANTS:
             raise StabilityError(f"stability.points analyses {POINT_VARIANTS}, not {cfg.variant!r}")
         self.cfg = dataclasses.replace(cfg, robust=dataclasses.replace(cfg.robust, learn_jacobian=False))
+        stacked = cfg.variant in STACKED_VARIANTS
+        if stacked:                       # analysed frozen (module docstring)
+            self.cfg = dataclasses.replace(self.cfg, variant="paper-points-noadapt")
+        self.labels = STACKED_STATE_LABELS if stacked else STATE_LABELS
+        self.steps = _STACKED_STEPS if stacked else _STEPS
         self.h = scenario.period_s
         self.plant = Plant(fmu_path or ensure_fmu(), scenario.plant_params, interface="me",
                            instance_name="stability-points")
@@ -106,17 +119,20 @@ class _Loop:
 
 
 def _ctrl_vec(ctrl) -> np.ndarray:
-    """The controller's 17 dynamic states (module docstring)."""
+    """The controller's dynamic states (module docstring): 17 with the robust chain's reference
+    filter ``_f``, 5 without (paper-points)."""
     inner = ctrl.inner
-    st, f, prm = inner._st, inner._f, inner._prm
-    return np.concatenate([[st[S_U], st[S_DU], st[S_DDU]], f.ravel(), [prm[P_Z_BAR], prm[P_PSI_BAR]]])
+    st, prm = inner._st, inner._prm
+    f = inner._f.ravel() if hasattr(inner, "_f") else np.zeros(0)
+    return np.concatenate([[st[S_U], st[S_DU], st[S_DDU]], f, [prm[P_Z_BAR], prm[P_PSI_BAR]]])
 
 
 def _set_ctrl_vec(ctrl, c: np.ndarray) -> None:
     inner = ctrl.inner
     inner._st[S_U], inner._st[S_DU], inner._st[S_DDU] = c[0], c[1], c[2]
-    inner._f[:] = c[3:15].reshape(4, 3)
-    inner._prm[P_Z_BAR], inner._prm[P_PSI_BAR] = c[15], c[16]
+    if hasattr(inner, "_f"):
+        inner._f[:] = c[3:15].reshape(4, 3)
+    inner._prm[P_Z_BAR], inner._prm[P_PSI_BAR] = c[-2], c[-1]
 
 
 def _quat_mul(a, b):
@@ -127,7 +143,7 @@ def _quat_mul(a, b):
 
 
 def _perturbed(s: _Snapshot, d: np.ndarray) -> _Snapshot:
-    """``s`` moved by d (29,) in STATE_LABELS coordinates (attitude through the chart)."""
+    """``s`` moved by d (the loop's labels) in STATE_LABELS coordinates (attitude through the chart)."""
     x = s.x.copy()
     x[0:6] += d[0:6]
     a = d[6:9]
@@ -150,16 +166,17 @@ def _coords(s: _Snapshot, ref: _Snapshot) -> np.ndarray:
 
 
 def linearize_points(loop: _Loop, eq: _Snapshot) -> np.ndarray:
-    """The sampled closed loop's A (29, 29) at ``eq`` by central differences of one period."""
+    """The sampled closed loop's A (29, 29; 17 for paper-points: ``loop.labels``) at ``eq`` by
+    central differences of one period."""
     nxt = loop.period(eq)
-    n = len(STATE_LABELS)
+    n = len(loop.labels)
     A = np.empty((n, n))
     for j in range(n):
         d = np.zeros(n)
-        d[j] = _STEPS[j]
+        d[j] = loop.steps[j]
         plus = _coords(loop.period(_perturbed(eq, d)), nxt)
         minus = _coords(loop.period(_perturbed(eq, -d)), nxt)
-        A[:, j] = (plus - minus) / (2 * _STEPS[j])
+        A[:, j] = (plus - minus) / (2 * loop.steps[j])
     return A
 
 
@@ -170,7 +187,7 @@ def analyse_points(scenario, fmu_path=None, settle_s: float = 150.0, check_s: fl
     Parameters
     ----------
     scenario : run_core.scenario.Scenario
-        variant "partitioned" or "ibvs-calibrated-points".
+        one of controller.config.POINT_VARIANTS (the paper-points variants analysed frozen).
     settle_s : float
         Simulated time the nonlinear loop runs from the scenario's start to reach the
         equilibrium, s.
@@ -198,10 +215,10 @@ def analyse_points(scenario, fmu_path=None, settle_s: float = 150.0, check_s: fl
         say(f"settling the nonlinear loop for {settle_s:g} s")
         eq = loop.run(loop.start(), settle_s)
         step = _coords(loop.period(eq), eq)
-        say(f"linearising one period ({2 * len(STATE_LABELS)} perturbed periods)")
+        say(f"linearising one period ({2 * len(loop.labels)} perturbed periods)")
         A = linearize_points(loop, eq)
         sys = _ss(A, np.zeros((len(A), 1)), np.eye(len(A)), np.zeros((len(A), 1)), loop.h,
-                  STATE_LABELS, ["none"], STATE_LABELS, "points_loop")
+                  loop.labels, ["none"], loop.labels, "points_loop")
         ms = modes(sys)
         slow = ms[0]
         # cross-check: start on the slowest mode (its real part), follow the left-eigenvector coordinate
@@ -211,7 +228,7 @@ def analyse_points(scenario, fmu_path=None, settle_s: float = 150.0, check_s: fl
         v = np.real(V[:, i])
         # sized so that no state moves more than 2000 finite-difference steps (0.2 m, 0.02 m/s,
         # 2 mrad, 0.2 N, ...): small, but far above the equilibrium's residual motion
-        scale = 2000.0 / float(np.max(np.abs(v) / _STEPS))
+        scale = 2000.0 / float(np.max(np.abs(v) / loop.steps))
         say(f"cross-check: {check_s:g} s from the slowest mode")
         s = _perturbed(eq, scale * v)
         ts, eta = [], []
@@ -245,7 +262,7 @@ def analyse_points(scenario, fmu_path=None, settle_s: float = 150.0, check_s: fl
         px, _, _ = p.features()
         rms = float(np.sqrt(np.mean(np.sum((px - scenario.targets.points_d) ** 2, axis=1))))
         return dict(
-            sys=sys, modes=ms, stable=bool(all(mo["stable"] for mo in ms)), slowest=slow["s"],
+            sys=sys, modes=ms, states=list(loop.labels), analysed_variant=loop.cfg.variant, stable=bool(all(mo["stable"] for mo in ms)), slowest=slow["s"],
             verdict=verdict(slow),
             equilibrium=dict(t_s=eq.t, position_ned_m=eq.x[0:3].tolist(), z_bar_m=float(ctrl.z_bar),
                              psi_bar_rad=float(ctrl.psi_bar), image_error_rms_px=rms,
@@ -297,8 +314,9 @@ def points_json(r: dict) -> dict:
     return dict(stable=r["stable"], slowest_1_s=c(r["slowest"]), verdict=r["verdict"],
                 modes=[dict(s_1_s=c(m["s"]), eig=c(m["eig"]), zeta=m["zeta"],
                             time_constant_s=m["time_constant_s"]) for m in r["modes"]],
-                states=list(STATE_LABELS), A=r["sys"].A.tolist(), equilibrium=r["equilibrium"],
-                cross_check=r["cross_check"], margins=r.get("margins"), wall_time_s=r["wall_time_s"])
+                states=r["states"], analysed_variant=r["analysed_variant"], A=r["sys"].A.tolist(),
+                equilibrium=r["equilibrium"], cross_check=r["cross_check"], margins=r.get("margins"),
+                wall_time_s=r["wall_time_s"])
 
 
 # ------------------------------------------------------------------------------------------
@@ -320,7 +338,7 @@ def _plant_period(loop: _Loop, x: np.ndarray, u: np.ndarray) -> np.ndarray:
 
 def _controller_step(loop: _Loop, s: _Snapshot) -> tuple[np.ndarray, np.ndarray]:
     """The command (u, tau_x, tau_y, tau_z) (4,) the controller of ``s`` gives on the plant
-    state of ``s``, and its 17 states after that step (``s`` is not changed)."""
+    state of ``s``, and its states after that step (``loop.labels[12:]``) (``s`` is not changed)."""
     p, ctrl = loop.plant, copy.deepcopy(s.ctrl)
     p.set_continuous_states(s.x)
     p.output_vector().take(loop._idx, out=loop._z)
@@ -339,12 +357,12 @@ def split_points_loop(loop: _Loop, eq: _Snapshot):
         stability.common.PLANT_STATES (12, the attitude through the chart at ``eq``), inputs
         PLANT_INPUTS (u, tau_x, tau_y, tau_z; N), dt = the period.
     K : control.StateSpace
-        The controller: its 17 states (STATE_LABELS[12:]), inputs the plant's 12 states, outputs
+        The controller: its states (``loop.labels[12:]``: 17, 5 for paper-points), inputs the plant's 12 states, outputs
         the command PLANT_INPUTS; u_k = C c_k + D x_k, c_{k+1} = A c_k + B x_k.
     u_eq : ndarray, shape (4,)
         The command at ``eq`` (hover thrust N, torques N).
     """
-    n_c = len(STATE_LABELS) - _N_PLANT
+    n_c = len(loop.labels) - _N_PLANT
     u_eq, c_next = _controller_step(loop, eq)
     x_next = _plant_period(loop, eq.x, u_eq)
 
@@ -354,16 +372,16 @@ def split_points_loop(loop: _Loop, eq: _Snapshot):
     Ap, Bp = np.empty((_N_PLANT, _N_PLANT)), np.empty((_N_PLANT, 4))
     Ak, Bk = np.empty((n_c, n_c)), np.empty((n_c, _N_PLANT))
     Ck, Dk = np.empty((4, n_c)), np.empty((4, _N_PLANT))
-    for j in range(len(STATE_LABELS)):
-        d = np.zeros(len(STATE_LABELS))
-        d[j] = _STEPS[j]
+    for j in range(len(loop.labels)):
+        d = np.zeros(len(loop.labels))
+        d[j] = loop.steps[j]
         (up, cp), (um, cm_) = (_controller_step(loop, _perturbed(eq, sgn * d)) for sgn in (1.0, -1.0))
-        du, dc = (up - um) / (2 * _STEPS[j]), (cp - cm_) / (2 * _STEPS[j])
+        du, dc = (up - um) / (2 * loop.steps[j]), (cp - cm_) / (2 * loop.steps[j])
         if j < _N_PLANT:
             Dk[:, j], Bk[:, j] = du, dc
             xp, xm = (_perturbed(eq, sgn * d).x for sgn in (1.0, -1.0))
             Ap[:, j] = (plant_coords(_plant_period(loop, xp, u_eq))
-                        - plant_coords(_plant_period(loop, xm, u_eq))) / (2 * _STEPS[j])
+                        - plant_coords(_plant_period(loop, xm, u_eq))) / (2 * loop.steps[j])
         else:
             Ck[:, j - _N_PLANT], Ak[:, j - _N_PLANT] = du, dc
     for i in range(4):
@@ -373,7 +391,7 @@ def split_points_loop(loop: _Loop, eq: _Snapshot):
                     - plant_coords(_plant_period(loop, eq.x, u_eq - e))) / (2 * _INPUT_STEPS[i])
     P = _ss(Ap, Bp, np.eye(_N_PLANT), np.zeros((_N_PLANT, 4)), loop.h, PLANT_STATES, PLANT_INPUTS,
             PLANT_STATES, "plant_d")
-    K = _ss(Ak, Bk, Ck, Dk, loop.h, STATE_LABELS[_N_PLANT:], PLANT_STATES, PLANT_INPUTS, "ctrl_d")
+    K = _ss(Ak, Bk, Ck, Dk, loop.h, loop.labels[_N_PLANT:], PLANT_STATES, PLANT_INPUTS, "ctrl_d")
     return P, K, u_eq
 
 
@@ -482,8 +500,8 @@ def run_delayed(loop: _Loop, s: _Snapshot, register: np.ndarray, duration_s: flo
     -------
     t : ndarray, shape (m,)
         Times since the start, s, every ``every`` periods.
-    dev : ndarray, shape (m, 29 + 4 n)
-        The loop's state there in the coordinates of :func:`composed_loop` (STATE_LABELS
+    dev : ndarray, shape (m, len(loop.labels) + 4 n)
+        The loop's state there in the coordinates of :func:`composed_loop` (``loop.labels``
         relative to ``ref``, then the register relative to ``u_ref``, newest first).
     """
     ctrl, t = copy.deepcopy(s.ctrl), s.t
@@ -530,10 +548,11 @@ def delay_cross_check(loop: _Loop, eq: _Snapshot, P, K, u_eq: np.ndarray, whole_
         pred = math.log(abs(lam[i])) / loop.h
         w = np.linalg.solve(V.T, np.eye(len(lam))[i])          # left eigenvector: w^T V = e_i^T
         v = np.real(V[:, i])
-        steps = np.concatenate([_STEPS, np.tile(_INPUT_STEPS, n)])
+        steps = np.concatenate([loop.steps, np.tile(_INPUT_STEPS, n)])
         v = v * (2000.0 / float(np.max(np.abs(v) / steps)))
-        start = _perturbed(eq, v[:len(STATE_LABELS)])
-        register = u_eq + v[len(STATE_LABELS):].reshape(n, 4)
+        nl = len(loop.labels)
+        start = _perturbed(eq, v[:nl])
+        register = u_eq + v[nl:].reshape(n, 4)
         ts, dev = run_delayed(loop, start, register, duration_s, eq, u_eq, every=25)
         eta = np.abs(dev @ w)
         m = ts >= 5.0
