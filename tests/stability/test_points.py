@@ -6,7 +6,8 @@ import pytest
 
 from run_core.scenario import load_scenario
 from stability.common import StabilityError
-from stability.points import STATE_LABELS, analyse_points
+from stability.points import analyse_points
+from stability.points_loop import STATE_LABELS
 
 
 @pytest.fixture(scope="module")
