@@ -194,6 +194,24 @@ def add_potentials(rhs, theta, c1, dU2, ch):
 
 
 @njit
+def chain_command(xi, v, R, w, euler, st, prm, img3, img_yaw, img3r, img_yawr, kappa, I, Pinv, out):
+    """The backstepping chain (eqs. 8-29) with the image terms, its torque and rate laws (eqs. 31,
+    32): u'' into st (and u' = u'_d in rate mode), the command (u, tau, rate setpoint) into
+    ``out``; returns the chain (its errors, for eq. 37 and the diagnostics)."""
+    ch = chain(xi, v, R, w, euler, st[S_U], st[S_DU], prm[P_M], prm[P_G], prm[P_Z_BAR],
+               prm[P_PSI_BAR], NO_REF)
+    ddu, _, tau = torque_law(ch, img3, img_yaw, kappa, I, Pinv, prm[P_C1], prm[P_C2])
+    wd, du_d = rate_law(ch, img3r, img_yawr)
+    st[S_DDU] = ddu
+    if prm[P_RATE_MODE] != 0.0:
+        st[S_DU] = du_d
+    out[O_U] = st[S_U]
+    out[O_TAU_X], out[O_TAU_Y], out[O_TAU_Z] = tau
+    out[O_WD_P], out[O_WD_Q], out[O_WD_R] = wd
+    return ch
+
+
+@njit
 def paper_step(t, z, st, prm, KK, I, Pinv, theta, rhs, Linv, H, Minv, G, W0, out):
     """One control period of the paper's law (eqs. 8-37): integrate to t, write the command for
     [t, t+h) and the diagnostics into ``out``; updates st, theta, rhs (Minv: its cache)."""
@@ -214,21 +232,13 @@ def paper_step(t, z, st, prm, KK, I, Pinv, theta, rhs, Linv, H, Minv, G, W0, out
             U2, dU2, _ = est.det_barrier(theta, R, xi, y, prm[P_U2_RHO], st[S_D0])
             n2 = math.sqrt(dU2 @ dU2 - (dU2[cm.I_N33] ** 2 if prm[P_N38] != 0.0 else 0.0))
         kappa = prm[P_K3] * abs(c1 * nsq) + prm[P_K4] * n2
-    ch = chain(xi, v, R, w, euler, st[S_U], st[S_DU], prm[P_M], prm[P_G], prm[P_Z_BAR],
-               prm[P_PSI_BAR], NO_REF)
-    ddu, _, tau = torque_law(ch, img3, img_yaw, kappa, I, Pinv, prm[P_C1], prm[P_C2])
-    wd, du_d = rate_law(ch, img3r, img_yawr)
-    st[S_DDU] = ddu
-    if prm[P_RATE_MODE] != 0.0:
-        st[S_DU] = du_d
+    ch = chain_command(xi, v, R, w, euler, st, prm, img3, img_yaw, img3r, img_yawr, kappa, I, Pinv,
+                       out)
     if adapt:                                        # explicit part of eq. 37 on theta39
         h = _mtv(R, ch.d4)                           # R^T delta4
         rhs[:] = cm._functional_A(regressor_weights(Gk, h, sec * ch.e4), R, xi, y)   # Y_p^T o (eq. 37), sign: -(-)
         add_potentials(rhs, theta, c1, dU2, ch)
         st[S_HAVE_RHS] = 1.0
-    out[O_U] = st[S_U]
-    out[O_TAU_X], out[O_TAU_Y], out[O_TAU_Z] = tau
-    out[O_WD_P], out[O_WD_Q], out[O_WD_R] = wd
     report(out, ch, dy0, dy1, kappa, U1, U2, theta, G, W0, st[S_N_IMAGES], prm[P_N38] != 0.0)
 
 

@@ -39,14 +39,14 @@ import numpy as np
 
 from . import camera_model as cm
 from . import estimator as est
-from .backstepping import NO_REF, _mtv, chain, rate_law, torque_law
+from .backstepping import _mtv
 from .jit import njit
-from .paper import (O_TAU_X, O_TAU_Z, O_U, O_WD_P, O_WD_R, P_ADAPT, P_ALPHA1, P_BETA1, P_C1, P_C2,
-                    P_FIXED_SQ, P_G, P_K3, P_K4, P_M, P_N38, P_PSI_BAR, P_RATE_MODE, P_U2_DET,
-                    P_U2_RHO, P_Z_BAR, S_DDU, S_DU, S_HAVE_RHS, S_N_IMAGES, S_U,
-                    PaperController, add_potentials, advance, image_terms, regressor_weights, report)
+from .paper import (P_ADAPT, P_ALPHA1, P_BETA1, P_FIXED_SQ, P_K3, P_K4, P_N38, P_U2_DET,
+                    P_U2_RHO, S_HAVE_RHS, S_N_IMAGES, PaperController, add_potentials, advance,
+                    chain_command, image_terms, regressor_weights, report)
 from .partitioned import PartitionedController
 from .types import Command
+
 
 @njit
 def paper_points_step(t, z, st, prm, KK, I, Pinv, theta, rhs, Linv, H, Minv, G, W0, out,
@@ -115,13 +115,8 @@ def paper_points_step(t, z, st, prm, KK, I, Pinv, theta, rhs, Linv, H, Minv, G, 
             fixed = dU2[theta.size - 2] ** 2 if prm[P_N38] != 0.0 else 0.0     # n33: N is last
             n2 = math.sqrt(dU2 @ dU2 - fixed)
         kappa = prm[P_K3] * abs(c1 * nsq) + prm[P_K4] * n2
-    ch = chain(xi, v, R, w, euler, st[S_U], st[S_DU], prm[P_M], prm[P_G], prm[P_Z_BAR],
-               prm[P_PSI_BAR], NO_REF)
-    ddu, _, tau = torque_law(ch, img3, img_yaw, kappa, I, Pinv, prm[P_C1], prm[P_C2])
-    wd, du_d = rate_law(ch, img3r, img_yawr)
-    st[S_DDU] = ddu
-    if prm[P_RATE_MODE] != 0.0:
-        st[S_DU] = du_d
+    ch = chain_command(xi, v, R, w, euler, st, prm, img3, img_yaw, img3r, img_yawr, kappa, I, Pinv,
+                       out)
     if adapt:                                        # explicit part of eq. 37 on Theta
         h = _mtv(R, ch.d4)
         rhs[:] = 0.0
@@ -133,9 +128,6 @@ def paper_points_step(t, z, st, prm, KK, I, Pinv, theta, rhs, Linv, H, Minv, G, 
                 rhs[sel[i, k]] += wgt * r[k]         # S_i^T Y_p,i^T o / n_v
         add_potentials(rhs, theta, c1, dU2, ch)
         st[S_HAVE_RHS] = 1.0
-    out[O_U] = st[S_U]
-    out[O_TAU_X], out[O_TAU_X + 1], out[O_TAU_Z] = tau
-    out[O_WD_P], out[O_WD_P + 1], out[O_WD_R] = wd
     report(out, ch, dym0 * wgt, dym1 * wgt, kappa, U1, U2, theta, G, W0, st[S_N_IMAGES],
            prm[P_N38] != 0.0)
 
