@@ -48,7 +48,7 @@ from .jit import njit
 from .multipoint import ibvs_vehicle_command
 from .paper import P_PSI_BAR, P_YD_U, P_YD_V, P_Z_BAR
 from .robust import Q_EXTERNAL, R_EXT_E, R_EXT_N, RobustController
-from .types import Command
+from .types import MEASUREMENT_LAYOUT, Command
 
 
 @njit
@@ -241,8 +241,11 @@ class _PointsLaw:
         return RobustController(cfg)
 
     def reset(self) -> None:
-        """Back to t = 0: the inner law's state and the targets of the configuration."""
+        """Back to t = 0: the inner law's state and the targets of the configuration (the
+        height and yaw targets the image has moved go back to ``cfg.targets``)."""
         self.inner.reset()
+        prm = self.inner._prm
+        prm[P_Z_BAR], prm[P_PSI_BAR] = self.cfg.targets.z_bar, self.cfg.targets.psi_bar
         self.t_prev: float | None = None
 
     @property
@@ -295,6 +298,20 @@ class _PointsLaw:
             zc[12] = zc[13] = math.nan
             zc[14] = 0.0
         return self.inner.step_packed(t, zc)
+
+    def warm_up(self) -> None:
+        """Step twice at rest on the desired image (every point in view, level at the height
+        target), then :meth:`reset`: the compiled kernels of the inner law and of the outer step
+        are loaded (or compiled) now, not in the first control period of a real-time link (the
+        controller process calls this before it serves its first state)."""
+        n = len(self.points_d)
+        z = np.zeros(len(MEASUREMENT_LAYOUT))
+        z[2] = self.cfg.targets.z_bar
+        z[12:14], z[14] = self.points_d.mean(axis=0), 1.0
+        depth, visible = np.full(n, abs(self.cfg.targets.z_bar)), np.ones(n, bool)
+        for t in (0.0, 0.002):
+            self.step_points(t, z, self.points_d, depth, visible)
+        self.reset()
 
     def _move_targets(self, psi_rate: float, z_rate: float, dt: float) -> None:
         """Advance the yaw and height targets at psi_rate rad/s and z_rate m/s over dt s."""

@@ -166,3 +166,28 @@ def test_warm_up_leaves_the_controller_as_new():
                 assert np.array_equal(a.trace(), b.trace(), equal_nan=True)
                 p.set_inputs(ca.u, *ca.tau)
                 p.do_step(0.002)
+
+
+def test_warm_up_leaves_the_several_point_controllers_as_new():
+    """The several-point laws' warm_up() (run by a controller process before its first state)
+    steps and resets: the same commands and targets as a controller never warmed."""
+    from controller.types import MEASUREMENT_LAYOUT
+    from fmu_plant import Plant, ensure_fmu
+    from run_core.scenario import build_scenario, read_document, resolve_path
+    for variant in ("partitioned", "paper-points", "ibvs-calibrated-points"):
+        d = read_document(resolve_path("partitioned"))
+        d["controller"]["variant"] = variant
+        sc = build_scenario(d, "partitioned.toml")
+        a, b = make_controller(sc.controller_cfg), make_controller(sc.controller_cfg)
+        b.warm_up()
+        with Plant(ensure_fmu(), sc.plant_params) as p:
+            idx = [p.output_vector_names.index(n) for n in MEASUREMENT_LAYOUT]
+            for k in range(300):
+                z = p.output_vector()[idx]
+                px, depth, vis = p.features()
+                ca = a.step_points(k * 0.002, z, px, depth, vis)
+                cb = b.step_points(k * 0.002, z, px, depth, vis)
+                assert ca.u == cb.u and (ca.tau == cb.tau).all(), (variant, k)
+                assert (a.z_bar, a.psi_bar) == (b.z_bar, b.psi_bar)
+                p.set_inputs(ca.u, *ca.tau)
+                p.do_step(0.002)
