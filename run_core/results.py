@@ -5,7 +5,10 @@ one row per control period. Rows go into a block of ``BLOCK_ROWS`` rows in memor
 formatting on the loop); each full block is appended to ``trajectory.npy`` (float64, the
 ``COLUMNS`` order) and the file's header is rewritten to count it, so the file is a valid
 ``.npy`` after every block: a killed process loses at most the rows of the block being filled
-(``BLOCK_ROWS`` = 256 rows = 0.512 s of a 2 ms run, 52 KB) and never leaves a half row.
+(``BLOCK_ROWS`` = 64 rows = 0.128 s of a 2 ms run, 13 KB) and never leaves a half row.
+Why 64: the MAVLink plant node writes a row while the controller computes the next step, and a
+64-row block (24 us) fits in that time; a 256-row one (44 us hot, ~160 us in the loop) stalled
+one lockstep step in 256 and made over a third of the round trip's slowest 1 %.
 ``finish`` appends the last partial block, always writes the summary, then exports
 ``trajectory.csv`` from the binary file (the same rows, ``%r`` = shortest exact decimal,
 bit-for-bit round trip). ``read_trajectory`` reads either file.
@@ -44,7 +47,7 @@ _I_IMG_U, _I_IMG_V, _I_VISIBLE, _I_Z = (COLUMNS.index(c) for c in ("img_u", "img
 PLOT_ROWS = 1 << 15
 
 #: Rows of one block of trajectory.npy (module docstring: what a hard crash can lose).
-BLOCK_ROWS = 256
+BLOCK_ROWS = 64
 
 #: Bytes of the .npy header (format 1.0, padded): fixed, so it can be rewritten in place.
 _NPY_HEADER_BYTES = 128

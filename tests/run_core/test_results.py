@@ -88,7 +88,7 @@ os.kill(os.getpid(), signal.SIGKILL)
     p = subprocess.run([sys.executable, "-c", code], cwd=REPO)
     assert p.returncode == -signal.SIGKILL
     a = np.load(tmp_path / "trajectory.npy")
-    assert a.shape == (2 * BLOCK_ROWS, len(COLUMNS)) and 600 - len(a) < BLOCK_ROWS
+    assert a.shape == (600 // BLOCK_ROWS * BLOCK_ROWS, len(COLUMNS)) and 600 - len(a) < BLOCK_ROWS
     assert np.array_equal(a[:, COLUMNS.index("z")], -55.0 + np.arange(len(a)) / 3.0)
 
 
