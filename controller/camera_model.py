@@ -79,6 +79,12 @@ def to39(theta: np.ndarray) -> np.ndarray:
     return out
 
 
+def n3_of(theta: np.ndarray) -> np.ndarray:
+    """N3 (3, 3), the first three columns of N, from a full parameter vector: theta39 or the
+    stacked Theta of several points (N is the last 12 entries of both)."""
+    return np.ascontiguousarray(np.asarray(theta)[-12:].reshape(3, 4)[:, :3])
+
+
 def reduce(theta39: np.ndarray, n_params: int) -> np.ndarray:
     """theta39 -> the ``n_params`` (38 | 39) vector (38 requires n33 == 1: divide first)."""
     theta39 = np.asarray(theta39, float)

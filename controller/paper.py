@@ -337,8 +337,9 @@ class PaperController:
         self._args = None               # the kernel's arguments after (t, z), built on first use
 
     def _set_Linv(self, linv_free):
-        """Diagonal of Lambda^-1 on the full 39-vector; 0 on n33 when it is fixed (38 params),
-        so every update runs on theta39 without index gymnastics and n33 stays exactly 1."""
+        """Diagonal of Lambda^-1 on the full vector (theta39, or the stacked Theta); 0 on n33
+        when it is fixed, so every update runs on the full vector without index gymnastics and
+        n33 stays exactly 1."""
         self._Linv = np.zeros(self._theta0_39.size)
         self._Linv[self._free] = linv_free
 

@@ -182,11 +182,6 @@ class PaperPointsCore(PaperController):
     def _kernel_args(self) -> tuple:
         return super()._kernel_args() + (self._pix, self._vis, self._sel, self.points_d, self._d0)
 
-    def n3_hat(self) -> np.ndarray:
-        """N3-hat (3, 3): the first three columns of Theta's N part."""
-        n0 = 27 * self.n_points
-        return np.ascontiguousarray(self.theta[n0:n0 + 12].reshape(3, 4)[:, :3])
-
     def step_pixels(self, t: float, z: np.ndarray, pixels: np.ndarray, visible: np.ndarray) -> Command:
         """One control period on n points.
 
@@ -227,9 +222,6 @@ class PaperPointsController(PartitionedController):
 
     def _make_inner(self, cfg):
         return PaperPointsCore(cfg)
-
-    def n3_hat(self) -> np.ndarray:
-        return self.inner.n3_hat()
 
     def _outer(self, dt, z, pixels, depth) -> None:
         """n >= 2: the similarity of the point sets moves z_bar, psi_bar (as "partitioned")."""

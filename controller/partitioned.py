@@ -355,8 +355,9 @@ class PartitionedController(_PointsLaw):
         self.fit: tuple[float, float, np.ndarray] | None = None   # the last (s, delta, t)
 
     def n3_hat(self) -> np.ndarray:
-        """N3-hat (3, 3): the first three columns of the estimated projection matrix."""
-        return np.ascontiguousarray(cm.to39(self.inner.theta)[27:].reshape(3, 4)[:, :3])
+        """N3-hat (3, 3): the first three columns of the estimated projection matrix (the inner
+        law's full theta-hat: theta39, or the stacked Theta of paper-points)."""
+        return cm.n3_of(self.inner.theta)
 
     def _outer(self, dt, z, pixels, depth) -> None:
         """The similarity of the point sets moves the targets (depth not used: uncalibrated)."""
