@@ -79,14 +79,23 @@ class PointsLoop:
         """The scenario's initial state with a fresh controller."""
         return Snapshot(self.plant.continuous_states(), make_controller(self.cfg), 0.0)
 
-    def _advance(self, ctrl, t: float) -> None:
-        """One period from the plant's current state: ``ctrl`` steps in place at t."""
+    def command(self, ctrl, t: float) -> np.ndarray:
+        """The command (u, tau_x, tau_y, tau_z) (4,), N, of ``ctrl`` (stepped in place at t) on
+        the plant's current outputs and points."""
         p = self.plant
         p.output_vector().take(self._idx, out=self._z)
         px, depth, vis = p.features()
         cmd = ctrl.step_points(t, self._z, px, depth, vis)
-        p.set_inputs(cmd.u, *cmd.tau)
-        p.do_step(self.h)
+        return np.array([cmd.u, *cmd.tau])
+
+    def apply(self, u: np.ndarray) -> None:
+        """One period of the plant from its current state with the inputs ``u`` (4,) held."""
+        self.plant.set_inputs(*u)
+        self.plant.do_step(self.h)
+
+    def _advance(self, ctrl, t: float) -> None:
+        """One period from the plant's current state: ``ctrl`` steps in place at t."""
+        self.apply(self.command(ctrl, t))
 
     def period(self, s: Snapshot) -> Snapshot:
         """The snapshot one period later (``s`` is not changed)."""

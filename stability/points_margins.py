@@ -24,22 +24,17 @@ _N_PLANT = len(PLANT_STATES)
 
 def _plant_period(loop: PointsLoop, x: np.ndarray, u: np.ndarray) -> np.ndarray:
     """FMU continuous states (13,) one period after ``x`` with the inputs ``u`` (4,) held."""
-    p = loop.plant
-    p.set_continuous_states(x)
-    p.set_inputs(*u)
-    p.do_step(loop.h)
-    return p.continuous_states()
+    loop.plant.set_continuous_states(x)
+    loop.apply(u)
+    return loop.plant.continuous_states()
 
 
 def _controller_step(loop: PointsLoop, s: Snapshot) -> tuple[np.ndarray, np.ndarray]:
     """The command (u, tau_x, tau_y, tau_z) (4,) the controller of ``s`` gives on the plant
     state of ``s``, and its states after that step (``loop.labels[12:]``) (``s`` is not changed)."""
-    p, ctrl = loop.plant, copy.deepcopy(s.ctrl)
-    p.set_continuous_states(s.x)
-    p.output_vector().take(loop._idx, out=loop._z)
-    px, depth, vis = p.features()
-    cmd = ctrl.step_points(s.t, loop._z, px, depth, vis)
-    return np.array([cmd.u, *cmd.tau]), ctrl_vec(ctrl)
+    ctrl = copy.deepcopy(s.ctrl)
+    loop.plant.set_continuous_states(s.x)
+    return loop.command(ctrl, s.t), ctrl_vec(ctrl)
 
 
 def split_points_loop(loop: PointsLoop, eq: Snapshot):
@@ -58,7 +53,7 @@ def split_points_loop(loop: PointsLoop, eq: Snapshot):
         The command at ``eq`` (hover thrust N, torques N).
     """
     n_c = len(loop.labels) - _N_PLANT
-    u_eq, c_next = _controller_step(loop, eq)
+    u_eq, _ = _controller_step(loop, eq)
     x_next = _plant_period(loop, eq.x, u_eq)
 
     def plant_coords(x):
@@ -70,11 +65,12 @@ def split_points_loop(loop: PointsLoop, eq: Snapshot):
     for j in range(len(loop.labels)):
         d = np.zeros(len(loop.labels))
         d[j] = loop.steps[j]
-        (up, cp), (um, cm_) = (_controller_step(loop, perturbed(eq, sgn * d)) for sgn in (1.0, -1.0))
+        sp, sm = perturbed(eq, d), perturbed(eq, -d)
+        (up, cp), (um, cm_) = _controller_step(loop, sp), _controller_step(loop, sm)
         du, dc = (up - um) / (2 * loop.steps[j]), (cp - cm_) / (2 * loop.steps[j])
         if j < _N_PLANT:
             Dk[:, j], Bk[:, j] = du, dc
-            xp, xm = (perturbed(eq, sgn * d).x for sgn in (1.0, -1.0))
+            xp, xm = sp.x, sm.x
             Ap[:, j] = (plant_coords(_plant_period(loop, xp, u_eq))
                         - plant_coords(_plant_period(loop, xm, u_eq))) / (2 * loop.steps[j])
         else:
@@ -205,12 +201,8 @@ def run_delayed(loop: PointsLoop, s: Snapshot, register: np.ndarray, duration_s:
     fifo = [np.array(r, float) for r in register[::-1]]          # oldest first
     ts, dev = [], []
     for k in range(int(round(duration_s / loop.h))):
-        p.output_vector().take(loop._idx, out=loop._z)
-        px, depth, vis = p.features()
-        cmd = ctrl.step_points(t, loop._z, px, depth, vis)
-        fifo.append(np.array([cmd.u, *cmd.tau]))
-        p.set_inputs(*fifo.pop(0))
-        p.do_step(loop.h)
+        fifo.append(loop.command(ctrl, t))
+        loop.apply(fifo.pop(0))
         t += loop.h
         if (k + 1) % every == 0:
             ts.append(t - s.t)
