@@ -80,46 +80,84 @@ class StateLimits:
     pixel_max_px: float = 1e6
 
 
+def attitude_problem(roll: float, pitch: float, yaw: float, p: float, q: float, r: float,
+                     limits: StateLimits) -> str | None:
+    """Why ATTITUDE's fields (rad, rad/s) must not be used (:func:`state_problem`), or None."""
+    isfinite = math.isfinite
+    if not (isfinite(roll) and isfinite(pitch) and isfinite(yaw) and isfinite(p) and isfinite(q)
+            and isfinite(r)):
+        return "non_finite_state"
+    amax, rmax = limits.angle_max_rad, limits.rate_max_rad_s
+    if (abs(roll) > amax or abs(pitch) > amax or abs(yaw) > limits.yaw_max_rad
+            or abs(p) > rmax or abs(q) > rmax or abs(r) > rmax):
+        return "state_out_of_range"
+    return None
+
+
+def position_problem(x: float, y: float, z: float, vx: float, vy: float, vz: float,
+                     limits: StateLimits) -> str | None:
+    """Why LOCAL_POSITION_NED's fields (m, m/s) must not be used (:func:`state_problem`), or None."""
+    isfinite = math.isfinite
+    if not (isfinite(x) and isfinite(y) and isfinite(z) and isfinite(vx) and isfinite(vy)
+            and isfinite(vz)):
+        return "non_finite_state"
+    pmax, vmax = limits.position_max_m, limits.velocity_max_mps
+    if (abs(x) > pmax or abs(y) > pmax or abs(z) > pmax
+            or abs(vx) > vmax or abs(vy) > vmax or abs(vz) > vmax):
+        return "state_out_of_range"
+    return None
+
+
+def features_problem(u, v, count: int, visible: int, limits: StateLimits) -> str | None:
+    """Why IMAGE_FEATURES' fields (pixels u, v [px] of ``count`` points, ``visible`` bits) must
+    not be used (:func:`state_problem`), or None."""
+    if count > MAX_FEATURES:
+        return "bad_feature_count"
+    isfinite = math.isfinite
+    for i in range(count):
+        if visible >> i & 1:
+            ui, vi = u[i], v[i]
+            if not (isfinite(ui) and isfinite(vi)):
+                return "non_finite_state"
+            if abs(ui) > limits.pixel_max_px or abs(vi) > limits.pixel_max_px:
+                return "state_out_of_range"
+    return None
+
+
 def state_problem(msg, limits: StateLimits) -> str | None:
     """Why a state message (ATTITUDE, LOCAL_POSITION_NED, IMAGE_FEATURES) must not be used, or
     None: ``non_finite_state`` (NaN or inf in a field the controller uses), ``state_out_of_range``,
     ``bad_feature_count``."""
     mid = msg.get_msgId()
-    isfinite = math.isfinite
     if mid == mav.MAVLINK_MSG_ID_ATTITUDE:
-        roll, pitch, yaw = msg.roll, msg.pitch, msg.yaw
-        p, q, r = msg.rollspeed, msg.pitchspeed, msg.yawspeed
-        if not (isfinite(roll) and isfinite(pitch) and isfinite(yaw) and isfinite(p) and isfinite(q)
-                and isfinite(r)):
-            return "non_finite_state"
-        amax, rmax = limits.angle_max_rad, limits.rate_max_rad_s
-        if (abs(roll) > amax or abs(pitch) > amax or abs(yaw) > limits.yaw_max_rad
-                or abs(p) > rmax or abs(q) > rmax or abs(r) > rmax):
-            return "state_out_of_range"
-        return None
+        return attitude_problem(msg.roll, msg.pitch, msg.yaw, msg.rollspeed, msg.pitchspeed, msg.yawspeed,
+                                limits)
     if mid == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-        x, y, z, vx, vy, vz = msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz
-        if not (isfinite(x) and isfinite(y) and isfinite(z) and isfinite(vx) and isfinite(vy)
-                and isfinite(vz)):
-            return "non_finite_state"
-        pmax, vmax = limits.position_max_m, limits.velocity_max_mps
-        if (abs(x) > pmax or abs(y) > pmax or abs(z) > pmax
-                or abs(vx) > vmax or abs(vy) > vmax or abs(vz) > vmax):
-            return "state_out_of_range"
-        return None
+        return position_problem(msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, limits)
     if mid == mav.MAVLINK_MSG_ID_IMAGE_FEATURES:
-        count, visible = msg.count, msg.visible
-        if count > MAX_FEATURES:
-            return "bad_feature_count"
-        for i in range(count):
-            if visible >> i & 1:
-                u, v = msg.u[i], msg.v[i]
-                if not (isfinite(u) and isfinite(v)):
-                    return "non_finite_state"
-                if abs(u) > limits.pixel_max_px or abs(v) > limits.pixel_max_px:
-                    return "state_out_of_range"
-        return None
+        return features_problem(msg.u, msg.v, msg.count, msg.visible, limits)
     return "not_a_state"
+
+
+#: the state of one step in one datagram (:func:`state_fields`): its values as
+#: :meth:`wire.FrameGroup.unpack` reads them are what the controller node steps on
+STATE_GROUP = wire.FrameGroup((wire.ATTITUDE, wire.LOCAL_POSITION_NED, wire.IMAGE_FEATURES))
+_ATT, _POS = STATE_GROUP.at(0, "roll"), STATE_GROUP.at(1, "x")
+_U, _V = STATE_GROUP.at(2, "u"), STATE_GROUP.at(2, "v")
+_T_ATT, _T_POS, _T_FEAT = STATE_GROUP.at(0, "time_boot_ms"), STATE_GROUP.at(1, "time_boot_ms"), STATE_GROUP.at(2, "time_usec")
+_COUNT, _VISIBLE = STATE_GROUP.at(2, "count"), STATE_GROUP.at(2, "visible")
+
+
+def state_values_problem(v: tuple, limits: StateLimits) -> str | None:
+    """:func:`state_problem` of the three messages of a :data:`STATE_GROUP` tuple ``v``, in their
+    order (the first problem)."""
+    return (attitude_problem(*v[_ATT:_ATT + 6], limits) or position_problem(*v[_POS:_POS + 6], limits)
+            or features_problem(v[_U:_U + MAX_FEATURES], v[_V:_V + MAX_FEATURES], v[_COUNT], v[_VISIBLE], limits))
+
+
+def state_values_times(v: tuple) -> tuple[int, int, int]:
+    """:func:`state_time_usec` of the three messages of a :data:`STATE_GROUP` tuple, us."""
+    return v[_T_ATT] * 1000, v[_T_POS] * 1000, v[_T_FEAT]
 
 
 def state_time_usec(msg) -> int:
@@ -138,9 +176,14 @@ def is_whole(v: float) -> bool:
 def diagnostics_problem(msg) -> str | None:
     """``bad_diagnostics`` when an IBVS_DIAGNOSTICS field is infinite or a norm is negative (NaN
     means "absent" and is accepted), else None."""
-    norms = (msg.theta_hat_norm, msg.e_norm)
-    values = (*norms, *msg.e1)
-    if any(math.isinf(v) for v in values) or any(v < 0 for v in norms):
+    return diagnostics_values_problem(msg.theta_hat_norm, msg.e_norm, *msg.e1)
+
+
+def diagnostics_values_problem(theta_hat_norm: float, e_norm: float, e1_u: float, e1_v: float) -> str | None:
+    """:func:`diagnostics_problem` of IBVS_DIAGNOSTICS' fields."""
+    isinf = math.isinf
+    if (isinf(theta_hat_norm) or isinf(e_norm) or isinf(e1_u) or isinf(e1_v)
+            or theta_hat_norm < 0 or e_norm < 0):
         return "bad_diagnostics"
     return None
 
@@ -225,11 +268,12 @@ def state_fields(outputs: dict, t: float, points: tuple | None = None) -> tuple:
             (wire.IMAGE_FEATURES, feat))
 
 
-def feature_points(feat) -> tuple[np.ndarray, np.ndarray]:
-    """IMAGE_FEATURES -> (pixels (count, 2) px, visible (count,) bool): every point it carries."""
-    n = feat.count
-    pixels = np.array([feat.u[:n], feat.v[:n]], dtype=float).T.reshape(n, 2)
-    return pixels, np.array([bool(feat.visible >> i & 1) for i in range(n)])
+def feature_points(v: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """A :data:`STATE_GROUP` tuple -> (pixels (count, 2) px, visible (count,) bool): every point
+    its IMAGE_FEATURES carries."""
+    n = v[_COUNT]
+    pixels = np.array([v[_U:_U + n], v[_V:_V + n]], dtype=float).T.reshape(n, 2)
+    return pixels, np.array([bool(v[_VISIBLE] >> i & 1) for i in range(n)])
 
 
 def state_messages(outputs: dict, t: float) -> list:
@@ -254,18 +298,18 @@ def measurement(att, pos, feat) -> Measurement:
     )
 
 
-def pack_state(att, pos, feat, z: np.ndarray) -> float:
-    """:func:`measurement` written into the packed measurement ``z`` (15,) in
-    controller.types.MEASUREMENT_LAYOUT order instead (pixel NaN and visible 0.0 when the visible
-    bit is clear): the controller node's fast path, no Measurement object. Returns its time, s."""
-    z[0], z[1], z[2], z[3], z[4], z[5] = pos.x, pos.y, pos.z, pos.vx, pos.vy, pos.vz
-    z[6], z[7], z[8] = att.roll, att.pitch, att.yaw
-    z[9], z[10], z[11] = att.rollspeed, att.pitchspeed, att.yawspeed
-    if feat.count >= 1 and (feat.visible & 1):
-        z[12], z[13], z[14] = feat.u[0], feat.v[0], 1.0
+def pack_state(v: tuple, z: np.ndarray) -> float:
+    """:func:`measurement` of a :data:`STATE_GROUP` tuple ``v``, written into the packed
+    measurement ``z`` (15,) in controller.types.MEASUREMENT_LAYOUT order instead (pixel NaN and
+    visible 0.0 when the visible bit is clear): the controller node's fast path, no Measurement
+    object. Returns its time, s."""
+    z[0:6] = v[_POS:_POS + 6]
+    z[6:12] = v[_ATT:_ATT + 6]
+    if v[_COUNT] >= 1 and (v[_VISIBLE] & 1):
+        z[12], z[13], z[14] = v[_U], v[_V], 1.0
     else:
         z[12], z[13], z[14] = math.nan, math.nan, 0.0
-    return feat.time_usec / 1e6
+    return v[_T_FEAT] / 1e6
 
 
 def setpoint_fields(cmd: Command, stamp: int, mode: str, limits: SetpointLimits,
@@ -320,7 +364,6 @@ def diagnostics_from_message(msg) -> dict:
     """IBVS_DIAGNOSTICS -> the diagnostics dict run_core.results.RunRecorder takes."""
     return {"theta_hat_norm": msg.theta_hat_norm, "e_norm": msg.e_norm, "e1": tuple(msg.e1)}
 
-
 def decode_setpoint(msg, limits: SetpointLimits, us: tuple[int, int]) -> Setpoint | str:
     """Validate a received setpoint message.
 
@@ -339,25 +382,42 @@ def decode_setpoint(msg, limits: SetpointLimits, us: tuple[int, int]) -> Setpoin
         ``not_a_setpoint``. A rejected setpoint is never applied.
     """
     mid = msg.get_msgId()
-    if mid not in (mav.MAVLINK_MSG_ID_THRUST_TORQUE_SETPOINT, mav.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET):
-        return "not_a_setpoint"
-    if msg.target_system != us[0] or msg.target_component != us[1]:
+    if mid == mav.MAVLINK_MSG_ID_THRUST_TORQUE_SETPOINT:
+        t0, t1, t2 = msg.tau
+        return torque_setpoint(msg.time_usec, msg.thrust, t0, t1, t2, msg.target_system, msg.target_component,
+                               limits, us)
+    if mid == mav.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET:
+        return rate_setpoint(msg.time_boot_ms, msg.target_system, msg.target_component, msg.type_mask,
+                             msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate, msg.thrust, limits, us)
+    return "not_a_setpoint"
+
+
+def torque_setpoint(time_usec: int, thrust: float, t0: float, t1: float, t2: float, target_system: int,
+                    target_component: int, limits: SetpointLimits, us: tuple[int, int]) -> Setpoint | str:
+    """:func:`decode_setpoint` of THRUST_TORQUE_SETPOINT's fields (thrust [N], tau [N])."""
+    if target_system != us[0] or target_component != us[1]:
         return "wrong_target"
     isfinite = math.isfinite
-    if mid == mav.MAVLINK_MSG_ID_THRUST_TORQUE_SETPOINT:
-        u = msg.thrust
-        t0, t1, t2 = msg.tau
-        if not (isfinite(u) and isfinite(t0) and isfinite(t1) and isfinite(t2)):
-            return "non_finite"
-        if not 0.0 <= u <= limits.thrust_max_n:
-            return "thrust_out_of_range"
-        m0, m1, m2 = limits.tau_max
-        if abs(t0) > m0 or abs(t1) > m1 or abs(t2) > m2:
-            return "tau_out_of_range"
-        return Setpoint(int(msg.time_usec), float(u), np.array((t0, t1, t2), dtype=float), None)
-    p, q, r, thrust = msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate, msg.thrust
-    if msg.type_mask != RATE_TYPE_MASK:
+    if not (isfinite(thrust) and isfinite(t0) and isfinite(t1) and isfinite(t2)):
+        return "non_finite"
+    if not 0.0 <= thrust <= limits.thrust_max_n:
+        return "thrust_out_of_range"
+    m0, m1, m2 = limits.tau_max
+    if abs(t0) > m0 or abs(t1) > m1 or abs(t2) > m2:
+        return "tau_out_of_range"
+    return Setpoint(int(time_usec), float(thrust), np.array((t0, t1, t2), dtype=float), None)
+
+
+def rate_setpoint(time_boot_ms: int, target_system: int, target_component: int, type_mask: int, p: float,
+                  q: float, r: float, thrust: float, limits: SetpointLimits,
+                  us: tuple[int, int]) -> Setpoint | str:
+    """:func:`decode_setpoint` of SET_ATTITUDE_TARGET's fields (body rates [rad/s], normalised
+    thrust)."""
+    if target_system != us[0] or target_component != us[1]:
+        return "wrong_target"
+    if type_mask != RATE_TYPE_MASK:
         return "bad_type_mask"
+    isfinite = math.isfinite
     if not (isfinite(thrust) and isfinite(p) and isfinite(q) and isfinite(r)):
         return "non_finite"
     if not 0.0 <= thrust <= 1.0:
@@ -365,5 +425,21 @@ def decode_setpoint(msg, limits: SetpointLimits, us: tuple[int, int]) -> Setpoin
     rmax = limits.rate_max_rad_s
     if abs(p) > rmax or abs(q) > rmax or abs(r) > rmax:
         return "rate_out_of_range"
-    return Setpoint(int(msg.time_boot_ms) * 1000, float(thrust) * limits.thrust_max_n, None,
+    return Setpoint(int(time_boot_ms) * 1000, float(thrust) * limits.thrust_max_n, None,
                     np.array((p, q, r), dtype=float))
+
+
+#: the controller's answer to one state in one datagram, per controller mode: the setpoint, then
+#: its IBVS_DIAGNOSTICS (what the controller node sends; :func:`reply_values` reads it)
+REPLY_GROUPS = {"torque": wire.FrameGroup((wire.THRUST_TORQUE_SETPOINT, wire.IBVS_DIAGNOSTICS)),
+                "rate": wire.FrameGroup((wire.SET_ATTITUDE_TARGET, wire.IBVS_DIAGNOSTICS))}
+
+
+def reply_values(mode: str, v: tuple, limits: SetpointLimits,
+                 us: tuple[int, int]) -> tuple[Setpoint | str, tuple[int, float, float, float, float]]:
+    """A :data:`REPLY_GROUPS` ``[mode]`` tuple -> (:func:`decode_setpoint` of its setpoint,
+    IBVS_DIAGNOSTICS' (time_usec, theta_hat_norm, e_norm, e1_u, e1_v))."""
+    if mode == "torque":
+        return torque_setpoint(*v[:7], limits, us), v[7:12]
+    # SET_ATTITUDE_TARGET in wire order: time_boot_ms, q[4], p, q, r, thrust, target_system, target_component, type_mask
+    return rate_setpoint(v[0], v[9], v[10], v[11], v[5], v[6], v[7], v[8], limits, us), v[12:17]

@@ -142,12 +142,13 @@ class ControllerNode:
         self.camera = (cfg.target[0], mav.MAV_COMP_ID_CAMERA)
         self._group_us = round(cfg.state_window_s * 1e6)
         link.expect_peer(cfg.target, self.camera)
+        link.expect_group(codec.STATE_GROUP, cfg.target)
         if hasattr(link.transport, "spin_s"):
             link.transport.spin_s = cfg.spin_s
         self.fresh: dict[str, object] = {}
         self._fresh_t = -1                   # time [us] of the state being collected in ``fresh``
         self._stepped_wall = 0.0             # monotonic clock when the last state was stepped on
-        self.ready: dict | None = None       # the newest complete state, stepped on after the batch
+        self.ready: tuple | None = None      # the newest complete state (STATE_GROUP values), stepped on after the batch
         self.states_skipped = 0              # complete states superseded before they were stepped on
         self.last_stamp = -1
         self.last_reply: tuple = ()         # the (MessageWire, values) parts answering last_stamp
@@ -195,14 +196,19 @@ class ControllerNode:
             batch = self.link.drain(min(next_hb - now, 0.05), budget_s=_BATCH_BUDGET_S)
             contact = False
             for m in batch:
-                src = (m.get_srcSystem(), m.get_srcComponent())
-                if src != self.cfg.target and not (src == self.camera and m.get_msgId() == _FEATURES):
-                    self.link.reject("wrong_source")      # (the link filters strangers already)
-                    continue
+                whole = m.__class__ is tuple       # a whole state datagram of the target's (expect_group)
+                if not whole:
+                    src = (m.get_srcSystem(), m.get_srcComponent())
+                    if src != self.cfg.target and not (src == self.camera and m.get_msgId() == _FEATURES):
+                        self.link.reject("wrong_source")      # (the link filters strangers already)
+                        continue
                 if heard is None:
                     self.pending_intervals = {mid: 0 for mid in _STATE}
                     next_req = heard = time.monotonic()
                 contact = True
+                if whole:
+                    self._take_state(*m)
+                    continue
                 status = self._handle(m)
                 if status is not None:
                     return status
@@ -227,9 +233,9 @@ class ControllerNode:
                 self._fresh_t = t_us
             self.fresh[_STATE[mid]] = m
             if len(self.fresh) == 3:              # a complete state; a newer one replaces it
-                if self.ready is not None:
-                    self.states_skipped += 1
-                self.ready, self.fresh = self.fresh, {}
+                f = self.fresh
+                self._ready(codec.STATE_GROUP.values_of((f["att"], f["pos"], f["feat"])))
+                self.fresh = {}
         elif mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
             if m.system_status == mav.MAV_STATE_POWEROFF:
                 if self.link.cfg.signing_key is not None and not getattr(m, "_signed", False):
@@ -242,10 +248,29 @@ class ControllerNode:
                 log.warning("SET_MESSAGE_INTERVAL answered with MAV_RESULT %d", m.result)
         return None
 
+    def _take_state(self, v: tuple, chunk: bytes) -> None:
+        """A whole state datagram (``v``: its STATE_GROUP values): ready at once when its three
+        messages pass their checks, belong to one state and nothing is half-collected; else its
+        messages go through :meth:`_handle` one by one, which then decides as for any other."""
+        t_att, t_pos, t_feat = codec.state_values_times(v)
+        g = self._group_us
+        if (not self.fresh and abs(t_pos - t_att) < g and abs(t_feat - t_att) < g
+                and codec.state_values_problem(v, self.cfg.state_limits) is None):
+            self._ready(v)
+            return
+        signed = self.link.cfg.signing_key is not None
+        for m in codec.STATE_GROUP.messages(chunk, signed, signed):
+            self._handle(m)
+
+    def _ready(self, v: tuple) -> None:
+        """A complete state (STATE_GROUP values); a newer one replaces it before the step."""
+        if self.ready is not None:
+            self.states_skipped += 1
+        self.ready = v
+
     def _step(self) -> int | None:
-        att, pos, feat = self.ready["att"], self.ready["pos"], self.ready["feat"]
-        self.ready = None
-        stamp = int(feat.time_usec)
+        v, self.ready = self.ready, None
+        stamp = codec.state_values_times(v)[2]
         if stamp <= self.last_stamp:
             if stamp == self.last_stamp and self.last_reply:
                 self.link.send_wire(*self.last_reply)
@@ -264,7 +289,7 @@ class ControllerNode:
         self._stepped_wall = now
         t0, c0 = time.perf_counter(), time.thread_time()
         z = self._z
-        t = codec.pack_state(att, pos, feat, z)
+        t = codec.pack_state(v, z)
         self._watch(t, bool(z[14] > 0.5))
         if self.cfg.max_gap_s is not None and self.last_stamp >= 0:
             gap = (stamp - self.last_stamp) / 1e6
@@ -275,7 +300,7 @@ class ControllerNode:
         t_ctrl = t - self.clock_offset if self.clock_offset else t
         t1 = time.perf_counter()
         if self._step_points is not None:          # several points (controller/partitioned.py)
-            pixels, visible = codec.feature_points(feat)
+            pixels, visible = codec.feature_points(v)
             cmd = self._step_points(t_ctrl, z, pixels, None, visible)
         elif self._step_packed is not None:
             cmd = self._step_packed(t_ctrl, z)

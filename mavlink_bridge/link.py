@@ -229,6 +229,7 @@ class Link:
         #: start of a frame still arriving
         self._rx: dict = {}
         self._confirm = getattr(transport, "confirm_source", None)
+        self._group: tuple | None = None   # (FrameGroup, its sender's (system, component)): expect_group
         if hasattr(transport, "on_reject"):
             transport.on_reject = self.reject
         if hasattr(transport, "on_stream_closed"):
@@ -253,6 +254,15 @@ class Link:
         """Accept frames from (system, component) ``ids`` (and ``more``: a vehicle's other
         components, e.g. its camera) only (None: from anyone)."""
         self.peer_ids = None if ids is None else frozenset((int(a), int(b)) for a, b in (ids, *more))
+
+    def expect_group(self, group: wire.FrameGroup | None, source: tuple[int, int] | None = None) -> None:
+        """Read a datagram that is exactly ``group``'s frames, all from ``source`` (system,
+        component), in one piece: :meth:`poll` and :meth:`drain` return it as one item
+        ``(values, chunk)`` (``values`` as :meth:`FrameGroup.unpack` gives them) instead of its
+        messages, after the checks the generic path makes (CRC, ids, signature, freshness) and
+        with the same bookkeeping (counts, tlog, peer binding). Any other datagram, and one of
+        these that fails a check, goes the generic way. None: no group."""
+        self._group = None if group is None else (group, (int(source[0]), int(source[1])))
 
     def send(self, *msgs) -> None:
         """Encode ``msgs`` (pymavlink objects) and send them as one chunk."""
@@ -305,6 +315,10 @@ class Link:
         stream = not self.transport.datagram
         if not isinstance(data, bytes):
             data = bytes(data)
+        if self._group is not None and not stream:
+            values = self._take(data)
+            if values is not None:
+                return [(values, data)]
         src = getattr(self.transport, "source", None) if stream else None
         head = self._rx.get(src) if stream else None
         buf = head + data if head else data
@@ -357,6 +371,33 @@ class Link:
         if confirmed and self._confirm is not None:
             self._confirm()
         return out
+
+    def _take(self, data: bytes) -> tuple | None:
+        """The values of ``data`` when it is the expected group (:meth:`expect_group`) and
+        passes every check of :meth:`_check`, else None with nothing recorded."""
+        group, (src, comp) = self._group
+        signed = self._key is not None
+        values = group.unpack(data, signed)
+        if values is None:
+            return None
+        for a in group.starts[signed]:
+            if data[a + 5] != src or data[a + 6] != comp:
+                return None
+        if self.peer_ids is not None and (src, comp) not in self.peer_ids:
+            return None
+        if signed:
+            signing = self.mav.signing
+            saved = dict(self._streams), signing.timestamp
+            for f in group.frames(data, signed):
+                if self._verify(f, src, comp) is not None:
+                    self._streams, signing.timestamp = saved    # as if never seen: the generic path decides
+                    return None
+        self.frames_received += len(group.wires)
+        if self._tlog is not None:
+            self._log(group.frames(data, signed))
+        if self._confirm is not None:
+            self._confirm()
+        return values
 
     def _check(self, frame: bytes):
         """One whole frame -> the decoded message, or the name of its rejection."""

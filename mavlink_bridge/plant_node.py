@@ -159,6 +159,7 @@ class PlantNode:
     def __init__(self, link: Link, cfg: PlantNodeConfig):
         self.link, self.cfg = link, cfg
         link.expect_peer(cfg.controller_ids)
+        link.expect_group(codec.REPLY_GROUPS[cfg.controller_mode], cfg.controller_ids)
         self.us = (link.cfg.sysid, link.cfg.compid)
         self.published = -1                 # stamp [us] of the newest published state
         self.setpoints: dict[int, codec.Setpoint] = {}
@@ -219,6 +220,9 @@ class PlantNode:
         """Wait up to ``timeout`` s for a chunk, then handle it and everything else already waiting
         (:meth:`Link.drain`: bounded wall-clock budget)."""
         for m in self.link.drain(timeout):
+            if m.__class__ is tuple:          # a whole reply datagram of the controller's (expect_group)
+                self._take_reply(m[0])
+                continue
             mid = m.get_msgId()
             if (m.get_srcSystem(), m.get_srcComponent()) != self.cfg.controller_ids:
                 self.link.reject("wrong_source")      # (the link filters these already)
@@ -229,19 +233,30 @@ class PlantNode:
             elif mid == mav.MAVLINK_MSG_ID_COMMAND_LONG:
                 self._on_command(m)
 
+    def _take_reply(self, v: tuple) -> None:
+        """A whole reply datagram (``v``: its REPLY_GROUPS values): its setpoint, then its
+        diagnostics, each judged as when it comes alone."""
+        sp, (stamp, *diag) = codec.reply_values(self.cfg.controller_mode, v, self.cfg.limits, self.us)
+        self._on_decoded_setpoint(sp)
+        self._on_diagnostics_values(stamp, *diag)
+
     def _on_diagnostics(self, m) -> None:
-        if not 0 <= m.time_usec <= self.published:
+        self._on_diagnostics_values(m.time_usec, m.theta_hat_norm, m.e_norm, *m.e1)
+
+    def _on_diagnostics_values(self, stamp: int, theta_hat_norm: float, e_norm: float, e1_u: float,
+                               e1_v: float) -> None:
+        if not 0 <= stamp <= self.published:
             self.link.reject("future_stamp")
             return
-        bad = codec.diagnostics_problem(m)
+        bad = codec.diagnostics_values_problem(theta_hat_norm, e_norm, e1_u, e1_v)
         if bad is not None:
             self.link.reject(bad)
             return
         self.diag_seen = True
-        diag = codec.diagnostics_from_message(m)
-        if self._pending is not None and self._pending[3] == m.time_usec:
+        diag = {"theta_hat_norm": theta_hat_norm, "e_norm": e_norm, "e1": (e1_u, e1_v)}
+        if self._pending is not None and self._pending[3] == stamp:
             self._flush(diag)
-        self.diags[m.time_usec] = diag
+        self.diags[stamp] = diag
         while len(self.diags) > 8:
             del self.diags[next(iter(self.diags))]
 
@@ -249,7 +264,9 @@ class PlantNode:
         if mid != _SETPOINT_ID[self.cfg.controller_mode]:
             self.link.reject("wrong_setpoint_type")
             return
-        sp = codec.decode_setpoint(m, self.cfg.limits, self.us)
+        self._on_decoded_setpoint(codec.decode_setpoint(m, self.cfg.limits, self.us))
+
+    def _on_decoded_setpoint(self, sp: codec.Setpoint | str) -> None:
         if isinstance(sp, str):
             self.link.reject(sp)
         elif sp.stamp_usec > self.published:

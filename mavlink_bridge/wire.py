@@ -164,6 +164,95 @@ class MessageWire:
         return m
 
 
+class FrameGroup:
+    """One datagram holding exactly one frame of each of ``wires``, in that order, every payload
+    whole (the control loop's state and reply chunks): checked and read with one ``struct`` call.
+
+    Parameters
+    ----------
+    wires : tuple of MessageWire
+
+    Notes
+    -----
+    :meth:`unpack` checks what the link's generic path checks on the bytes of a frame (MAVLink 2
+    magic, incompatibility flags, message id, length, CRC); the sender's ids and the signature
+    are the link's (:meth:`mavlink_bridge.link.Link.expect_group`). A chunk of another shape,
+    among them a frame whose payload had trailing zeros cut, is not this group's: ``None``, and
+    the generic path reads it, so nothing is accepted here that it would refuse.
+    """
+
+    def __init__(self, wires: tuple[MessageWire, ...]):
+        self.wires = tuple(wires)
+        #: per frame: (start, end of payload = start of the CRC) in an unsigned chunk
+        self._spans, fmt, start = [], "<", 0
+        for w in self.wires:
+            self._spans.append((start, start + 10 + w._size))
+            fmt += "10x" + w._struct.format.lstrip("<") + "{crc}"
+            start += 12 + w._size
+        self._unpackers = {False: struct.Struct(fmt.format(crc="2x")), True: struct.Struct(fmt.format(crc="15x"))}
+        self._heads = [(bytes((253, w._size)), bytes((w._id_lo & 0xFF, w._id_lo >> 8, w._id_hi))) for w in self.wires]
+        offsets, flat = [], 0
+        for w in self.wires:
+            offsets.append(flat)
+            flat += len(w._struct.unpack(w._zeros))
+        self._offsets = tuple(offsets)
+        #: where each frame starts in a chunk, unsigned (False) and signed (True)
+        self.starts = {signed: tuple(a + 13 * i * signed for i, (a, _) in enumerate(self._spans))
+                       for signed in (False, True)}
+
+    def size(self, signed: bool) -> int:
+        """Bytes of the whole chunk."""
+        return self._unpackers[signed].size
+
+    def at(self, i: int, field: str) -> int:
+        """Position in :meth:`unpack`'s tuple of ``field`` (the first element of an array) of the
+        ``i``-th message."""
+        w = self.wires[i]
+        lengths = dict(zip(w.cls.ordered_fieldnames, w.cls.array_lengths))
+        pos = self._offsets[i]
+        for name in w.cls.ordered_fieldnames:
+            if name == field:
+                return pos
+            pos += max(lengths[name], 1)
+        raise KeyError(f"{w.cls.msgname} has no field {field!r}")
+
+    def frames(self, chunk: bytes, signed: bool) -> list[bytes]:
+        """The frames of a chunk :meth:`unpack` accepted."""
+        extra = 13 if signed else 0
+        return [chunk[a:a + 12 + w._size + extra] for w, a in zip(self.wires, self.starts[signed])]
+
+    def unpack(self, chunk: bytes, signed: bool) -> tuple | None:
+        """All fields of all frames, each message's in wire order with arrays expanded (the
+        order of the dialect's ``unpacker``), or None when ``chunk`` is not this group
+        (class docstring). ``signed``: every frame must carry a signature block (not checked
+        here)."""
+        s = self._unpackers[signed]
+        if len(chunk) != s.size:
+            return None
+        flag = _SIGNED if signed else 0
+        shift = 0
+        for w, (a, e), (head, mid) in zip(self.wires, self._spans, self._heads):
+            a, e = a + shift, e + shift
+            if chunk[a:a + 2] != head or chunk[a + 2] != flag or chunk[a + 7:a + 10] != mid:
+                return None
+            if mcrf4xx(w.crc_extra, mcrf4xx(chunk[a + 1:e], 0xFFFF)) != chunk[e] | (chunk[e + 1] << 8):
+                return None
+            if signed:
+                shift += 13
+        return s.unpack(chunk)
+
+    def values_of(self, msgs) -> tuple:
+        """The tuple :meth:`unpack` gives, from the messages' own fields (one per wire, in order)."""
+        out = ()
+        for w, m in zip(self.wires, msgs):
+            out += w._flatten(*(getattr(m, f) for f in w.fields))
+        return out
+
+    def messages(self, chunk: bytes, signed: bool, verified: bool) -> list:
+        """The chunk's frames as the pymavlink message objects the generic path decodes."""
+        return [w.decode(f, signed, verified) for w, f in zip(self.wires, self.frames(chunk, signed))]
+
+
 #: message id -> its MessageWire, for :data:`LOOP_MESSAGES`
 BY_ID = {w.msg_id: w for w in (MessageWire(mav.mavlink_map[getattr(mav, "MAVLINK_MSG_ID_" + n)])
                                for n in LOOP_MESSAGES)}

@@ -64,7 +64,7 @@ def test_pack_state_is_the_packed_measurement(pair, visible):
     plant.send(*codec.state_messages({**OUTPUTS, "visible": visible}, 7.5))
     msgs = ctrl.poll(1.0)
     z = np.full(len(MEASUREMENT_LAYOUT), 123.0)
-    assert codec.pack_state(*msgs, z) == 7.5
+    assert codec.pack_state(codec.STATE_GROUP.values_of(msgs), z) == 7.5
     m = codec.measurement(*msgs)
     ref = pack_measurement(m, np.empty(len(MEASUREMENT_LAYOUT)))
     np.testing.assert_array_equal(z, ref)
@@ -83,7 +83,7 @@ def test_several_points_round_trip_and_each_visible_point_is_checked(pair):
     plant.send_wire(*codec.state_fields(OUTPUTS, 2.0, (pixels, visible)))
     att, pos, feat = ctrl.poll(1.0)
     assert feat.count == 5 and feat.visible == 0b01101
-    got, vis = codec.feature_points(feat)
+    got, vis = codec.feature_points(codec.STATE_GROUP.values_of((att, pos, feat)))
     np.testing.assert_array_equal(got, pixels.astype(np.float32).astype(float))
     np.testing.assert_array_equal(vis, visible)
     assert codec.state_problem(feat, codec.StateLimits()) is None
