@@ -293,11 +293,15 @@ class Link:
     def drain(self, timeout: float, budget_s: float | None = None) -> list:
         """Wait up to ``timeout`` s for a chunk, then read whatever else is already waiting, for
         at most ``budget_s`` s of wall clock (default :attr:`DRAIN_BUDGET_S`) or
-        :attr:`DRAIN_MAX_CHUNKS` chunks; return the accepted messages, in order of arrival."""
+        :attr:`DRAIN_MAX_CHUNKS` chunks; return the accepted messages, in order of arrival.
+        A chunk that came after the transport had seen itself empty (``idle_before``, a UDP
+        busy wait) is returned alone: nothing was waiting behind it."""
         data = self.transport.recv(timeout)
         if data is None:
             return []
         out = self._ingest(data) if data else []
+        if getattr(self.transport, "idle_before", False):
+            return out
         deadline = time.perf_counter() + (self.DRAIN_BUDGET_S if budget_s is None else budget_s)
         for _ in range(self.DRAIN_MAX_CHUNKS):
             data = self.transport.recv(0.0)

@@ -31,7 +31,9 @@ project's 2-core machine that halves a raw two-process ping-pong, 24 -> 12 us). 
 it on (``helivs run``: 300 us on both ends), where each end waits about one step of the other;
 real-time links leave it off: the spin would burn CPU every control period. A spin that comes
 back empty (the peer was slower: on a busy machine it may be waiting for the CPU this spin holds)
-makes the next :data:`SPIN_BACKOFF` waits block at once.
+makes the next :data:`SPIN_BACKOFF` waits block at once. A datagram the spin caught after it had
+seen the socket empty sets :attr:`UdpTransport.idle_before`: nothing else was waiting behind it,
+so the link need not look again (:meth:`mavlink_bridge.link.Link.drain`).
 """
 from __future__ import annotations
 
@@ -132,6 +134,9 @@ class UdpTransport(_Closing):
         #: longest busy wait of ``recv(timeout)`` before it blocks, s (module docstring); 0 = none
         self.spin_s = 0.0
         self._spin_skip = 0        # waits left that block at once (after a spin that came empty)
+        #: the datagram ``recv`` returned last came in a spin that had seen the socket empty
+        #: first (so no other datagram was waiting behind it); False for every other read
+        self.idle_before = False
 
     @property
     def address(self) -> tuple[str, int]:
@@ -154,6 +159,7 @@ class UdpTransport(_Closing):
         (``wrong_address``); ``b""`` is returned (something was read, nothing to parse).
         """
         got = None
+        self.idle_before = False
         if self.spin_s > 0 and timeout > 0:
             if self._spin_skip:
                 self._spin_skip -= 1
@@ -182,12 +188,21 @@ class UdpTransport(_Closing):
 
     def _spin(self, duration: float):
         """Non-blocking ``recvfrom`` retried for up to ``duration`` s: (data, address) or None
-        (nothing came; the caller then blocks in ``poll`` for the rest of its timeout)."""
+        (nothing came; the caller then blocks in ``poll`` for the rest of its timeout). Sets
+        :attr:`idle_before` when the datagram came after a look that found the socket empty."""
         end = time.perf_counter() + duration
         recvfrom, size, flags = self.sock.recvfrom, self.max_datagram, socket.MSG_DONTWAIT
+        try:
+            return recvfrom(size, flags)
+        except BlockingIOError:
+            pass
+        except OSError:
+            return None
         while True:
             try:
-                return recvfrom(size, flags)
+                got = recvfrom(size, flags)
+                self.idle_before = True
+                return got
             except BlockingIOError:
                 if time.perf_counter() >= end:
                     return None

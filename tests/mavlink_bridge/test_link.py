@@ -165,3 +165,30 @@ def test_udp_spin_reads_what_comes_during_and_after_it_and_keeps_the_timeout(mon
     finally:
         tx.close()
         rx.close()
+
+
+def test_a_datagram_caught_by_the_spin_after_an_empty_look_ends_the_drain_and_a_backlog_does_not():
+    """UdpTransport.idle_before: a state caught by the spin after it saw the socket empty is
+    read alone (nothing can be waiting behind it); states already queued are all read in one
+    drain, so a late controller still steps on the newest only."""
+    import threading
+
+    rx_t = UdpTransport("127.0.0.1", 0, listen=True)
+    tx_t = UdpTransport("127.0.0.1", rx_t.address[1], listen=False)
+    rx_t.spin_s = 0.5
+    rx, tx = Link(rx_t, LinkConfig(1, 191)), Link(tx_t, LinkConfig(1, 1))
+    try:
+        for t in (0.002, 0.004, 0.006):                       # a backlog of three states
+            tx.send_wire(*codec.state_fields(OUTPUTS, t))
+        time.sleep(0.05)
+        got = rx.drain(1.0, budget_s=1.0)
+        assert len(got) == 9 and not rx_t.idle_before
+        later = threading.Timer(0.02, tx.send_wire, codec.state_fields(OUTPUTS, 0.008))
+        later.start()
+        got = rx.drain(1.0, budget_s=1.0)
+        later.join()
+        assert len(got) == 3 and rx_t.idle_before
+        assert got[2].time_usec == 8000
+    finally:
+        rx.close()
+        tx.close()
