@@ -316,7 +316,9 @@ class ControllerNode:
         reply = (codec.setpoint_fields(cmd, stamp, self.cfg.mode, self.cfg.limits, self.cfg.target),)
         if diag is not None:
             reply += (codec.diagnostics_fields(diag, stamp),)
-        self.link.send_wire(*reply)        # one chunk: the setpoint, then its diagnostics
+            self.link.send_group(codec.REPLY_GROUPS[self.cfg.mode], reply)   # one chunk: the setpoint, then its diagnostics
+        else:
+            self.link.send_wire(*reply)
         self._time("compute_us", (time.perf_counter() - t0) * 1e6)
         self._time("compute_cpu_us", (time.thread_time() - c0) * 1e6)
         self._time("step_us", (t2 - t1) * 1e6)

@@ -283,6 +283,18 @@ class Link:
             self._log(frames)
         self.transport.send(b"".join(frames))
 
+    def send_group(self, group: wire.FrameGroup, parts) -> None:
+        """:meth:`send_wire` of ``parts``, which are ``group``'s messages in its order, packed
+        with the group's one-call packer (the same bytes; frame by frame when it declines)."""
+        chunk = group.pack(self.mav, parts)
+        if chunk is None:
+            self.send_wire(*parts)
+            return
+        self.frames_sent += len(parts)
+        if self._tlog is not None:
+            self._log(group.frames(chunk, self._key is not None))
+        self.transport.send(chunk)
+
     def poll(self, timeout: float) -> list:
         """Wait up to ``timeout`` s for one chunk; return its accepted messages (maybe none)."""
         data = self.transport.recv(timeout)

@@ -349,7 +349,7 @@ class PlantNode:
         parts = codec.state_fields(outputs, t, points)
         self.published = stamp
         self.sent_at = {stamp: time.perf_counter()}
-        self.link.send_wire(*parts)
+        self.link.send_group(codec.STATE_GROUP, parts)
         return stamp
 
     # --- the setpoint timeout (real time) -------------------------------------------------

@@ -190,6 +190,7 @@ class FrameGroup:
             fmt += "10x" + w._struct.format.lstrip("<") + "{crc}"
             start += 12 + w._size
         self._unpackers = {False: struct.Struct(fmt.format(crc="2x")), True: struct.Struct(fmt.format(crc="15x"))}
+        self._buffers = {signed: bytearray(u.size) for signed, u in self._unpackers.items()}
         self._heads = [(bytes((253, w._size)), bytes((w._id_lo & 0xFF, w._id_lo >> 8, w._id_hi))) for w in self.wires]
         offsets, flat = [], 0
         for w in self.wires:
@@ -240,6 +241,40 @@ class FrameGroup:
             if signed:
                 shift += 13
         return s.unpack(chunk)
+
+    def pack(self, mavlink, parts) -> bytes | None:
+        """The chunk :meth:`MessageWire.pack` would give for ``parts`` ((wire, values) of this
+        group's messages, values in XML field order), frame by frame, with one ``struct`` call
+        for the payloads; ``mavlink``'s sequence number and signing timestamp advance as they
+        would. None, with nothing advanced, when a payload ends in a zero byte (MAVLink 2 would
+        cut it): pack those frame by frame."""
+        signing = mavlink.signing
+        sign = bool(signing.sign_outgoing)
+        buf = self._buffers[sign]
+        flat = ()
+        for w, values in parts:
+            flat += w._flatten(*values)
+        self._unpackers[sign].pack_into(buf, 0, *flat)
+        starts = self.starts[sign]
+        for w, a in zip(self.wires, starts):
+            if not buf[a + 9 + w._size]:
+                return None
+        seq, src, comp = mavlink.seq, mavlink.srcSystem, mavlink.srcComponent
+        flags = _SIGNED if sign else 0
+        for i, (w, a) in enumerate(zip(self.wires, starts)):
+            e = a + 10 + w._size
+            _HEADER.pack_into(buf, a, 253, w._size, flags, 0, (seq + i) % 256, src, comp, w._id_lo, w._id_hi)
+            _CRC.pack_into(buf, e, mcrf4xx(w.crc_extra, mcrf4xx(buf[a + 1:e], 0xFFFF)))
+            if sign:
+                buf[e + 2] = signing.link_id
+                buf[e + 3:e + 9] = (signing.timestamp & 0xFFFFFFFFFFFF).to_bytes(6, "little")
+                buf[e + 9:e + 15] = _sha256(signing.secret_key + buf[a:e + 9]).digest()[:6]
+                signing.timestamp += 1
+        n = len(self.wires)
+        mavlink.seq = (seq + n) % 256
+        mavlink.total_packets_sent += n
+        mavlink.total_bytes_sent += len(buf)
+        return bytes(buf)
 
     def values_of(self, msgs) -> tuple:
         """The tuple :meth:`unpack` gives, from the messages' own fields (one per wire, in order)."""

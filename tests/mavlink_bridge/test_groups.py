@@ -174,3 +174,31 @@ def test_a_bad_state_taken_whole_is_rejected_by_name_as_when_it_comes_in_parts()
         v = codec.STATE_GROUP.unpack(chunk, False)
         per_message = [codec.state_problem(m, limits) for m in codec.STATE_GROUP.messages(chunk, False, False)]
         assert codec.state_values_problem(v, limits) == next((p for p in per_message if p), None) == reason
+
+
+@pytest.mark.parametrize("key", [None, KEY])
+def test_the_group_packer_writes_the_frames_the_message_packers_write(key):
+    """FrameGroup.pack: the same bytes as MessageWire.pack frame by frame, the sequence number
+    and the signing timestamp advanced the same; it declines (None, nothing advanced) where a
+    payload ends in a zero byte, which MAVLink 2 cuts."""
+    a, b = _sender(key), _sender(key)
+    b.mav.signing.timestamp = a.mav.signing.timestamp
+    rng = random.Random(11)
+    limits = codec.SetpointLimits()
+    for i in range(300):
+        out = {k: rng.uniform(-50.0, 50.0) for k in OUTPUTS} | {"visible": 1.0}
+        cmd = Command(rng.uniform(0, 90), np.array([rng.uniform(-5, 5) for _ in range(3)]), np.zeros(3))
+        for group, parts in ((codec.STATE_GROUP, codec.state_fields(out, 0.002 * i)),
+                             (codec.REPLY_GROUPS["torque"], (
+                                 codec.setpoint_fields(cmd, 2000 * i, "torque", limits, VEHICLE),
+                                 codec.diagnostics_fields((rng.random(), rng.random(), 1.0, 2.0), 2000 * i)))):
+            assert group.pack(a.mav, parts) == b"".join(w.pack(b.mav, v) for w, v in parts)
+            assert (a.mav.seq, a.mav.signing.timestamp) == (b.mav.seq, b.mav.signing.timestamp)
+    before = a.mav.seq, a.mav.signing.timestamp, a.mav.total_bytes_sent
+    assert codec.STATE_GROUP.pack(a.mav, codec.state_fields({**OUTPUTS, "r": 0.0}, 1.0)) is None
+    assert (a.mav.seq, a.mav.signing.timestamp, a.mav.total_bytes_sent) == before
+    fast, _ = _receivers(key)
+    a.send_group(codec.STATE_GROUP, codec.state_fields({**OUTPUTS, "r": 0.0}, 1.0))   # frame by frame
+    a.send_group(codec.STATE_GROUP, codec.state_fields(OUTPUTS, 1.002))                # one call
+    got = [fast._ingest(a.transport._tx.get_nowait()) for _ in range(2)]
+    assert [len(g) for g in got] == [3, 1] and fast.rejected == 0
