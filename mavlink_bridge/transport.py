@@ -31,7 +31,12 @@ project's 2-core machine that halves a raw two-process ping-pong, 24 -> 12 us). 
 it on (``helivs run``: 300 us on both ends), where each end waits about one step of the other;
 real-time links leave it off: the spin would burn CPU every control period. A spin that comes
 back empty (the peer was slower: on a busy machine it may be waiting for the CPU this spin holds)
-makes the next :data:`SPIN_BACKOFF` waits block at once. A datagram the spin caught after it had
+makes the next waits block at once: 1 after a first empty spin, then twice as many plus one after
+each further one in a row, at most :data:`SPIN_BACKOFF`; each spin that catches its datagram
+halves that number again. A machine that stays busy soon spins once in ~100 waits; on an idle one
+an odd slow step (the controller storing an image, a block of the trajectory written) costs one
+blocked wait, not 100 (a sender into a blocked receiver pays its wake-up: a 167-byte ``sendto``
+took 25.6 us against 5.6 us into a spinning one, measured 2026-12-17). A datagram the spin caught after it had
 seen the socket empty sets :attr:`UdpTransport.idle_before`: nothing else was waiting behind it,
 so the link need not look again (:meth:`mavlink_bridge.link.Link.drain`).
 """
@@ -45,7 +50,7 @@ import time
 from typing import Protocol
 
 
-#: waits that block without spinning after a spin came back empty (module docstring)
+#: most waits that block without spinning after spins that came back empty (module docstring)
 SPIN_BACKOFF = 100
 
 
@@ -134,6 +139,7 @@ class UdpTransport(_Closing):
         #: longest busy wait of ``recv(timeout)`` before it blocks, s (module docstring); 0 = none
         self.spin_s = 0.0
         self._spin_skip = 0        # waits left that block at once (after a spin that came empty)
+        self._backoff = 0          # waits the next empty spin makes block: grows, decays (module docstring)
         #: the datagram ``recv`` returned last came in a spin that had seen the socket empty
         #: first (so no other datagram was waiting behind it); False for every other read
         self.idle_before = False
@@ -167,9 +173,11 @@ class UdpTransport(_Closing):
                 got = self._spin(min(self.spin_s, timeout))
                 timeout -= min(self.spin_s, timeout)     # what is left of it for the blocking wait
                 if got is None:
-                    self._spin_skip = SPIN_BACKOFF
+                    self._backoff = self._spin_skip = min(2 * self._backoff + 1, SPIN_BACKOFF)
                     if timeout <= 0:
                         return None
+                else:
+                    self._backoff //= 2
         if got is None:
             if timeout > 0 and not self._poller.poll(timeout * 1e3):
                 return None

@@ -167,6 +167,35 @@ def test_udp_spin_reads_what_comes_during_and_after_it_and_keeps_the_timeout(mon
         rx.close()
 
 
+def test_the_spin_backs_off_one_wait_after_one_empty_spin_and_up_to_spin_backoff_after_many():
+    """An empty spin makes the next 1, 3, 7, ... (at most SPIN_BACKOFF) waits block at once; a
+    spin that catches its datagram halves the count: an idle machine's odd slow step costs one
+    blocked wait, a machine that stays busy soon spins once in ~100 waits."""
+    rx = UdpTransport("127.0.0.1", 0, listen=True)
+    tx = UdpTransport("127.0.0.1", rx.address[1], listen=False)
+    rx.spin_s = 0.0002
+    spun = []
+    spin = rx._spin
+    rx._spin = lambda d: spun.append(len(calls)) or spin(d)
+    calls = []
+    try:
+        for _ in range(300):                     # nothing comes: each spin is empty
+            calls.append(rx.recv(0.0005))
+        assert set(calls) == {None}
+        assert spun == [0, 2, 6, 14, 30, 62, 126, 227]
+        for _ in range(260):                     # now a datagram waits at every wait
+            tx.send(b"x")
+            calls.append(rx.recv(1.0))
+        assert calls[300:] == [b"x"] * 260
+        assert spun[8:] == list(range(328, 560)) and rx._backoff == 0     # every wait spins again
+        for _ in range(3):                       # one slow step: one blocked wait, then spinning
+            calls.append(rx.recv(0.0005))
+        assert spun[-2:] == [560, 562]
+    finally:
+        tx.close()
+        rx.close()
+
+
 def test_a_datagram_caught_by_the_spin_after_an_empty_look_ends_the_drain_and_a_backlog_does_not():
     """UdpTransport.idle_before: a state caught by the spin after it saw the socket empty is
     read alone (nothing can be waiting behind it); states already queued are all read in one
