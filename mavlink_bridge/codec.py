@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -188,8 +189,7 @@ def diagnostics_values_problem(theta_hat_norm: float, e_norm: float, e1_u: float
     return None
 
 
-@dataclass(frozen=True)
-class Setpoint:
+class Setpoint(NamedTuple):
     """A validated setpoint, ready for the plant side.
 
     Attributes

@@ -76,6 +76,8 @@ _SETPOINT_ID = {"torque": mav.MAVLINK_MSG_ID_THRUST_TORQUE_SETPOINT,
 _MAX_MSG_ID = 1 << 24           # MAVLink 2 message ids are 24 bits
 _MAX_INTERVAL_US = 1e9          # SET_MESSAGE_INTERVAL: longer than 1000 s is not a rate
 _WAIT_SLICE_S = 0.02            # longest wait between two ticks (HEARTBEAT, observer), wall s
+_NO_RATES = np.full(3, np.nan)  # Command.rates_sp of a torque setpoint (shared, read-only)
+_NO_RATES.flags.writeable = False
 
 
 @dataclass
@@ -173,6 +175,7 @@ class PlantNode:
         self._every = 1
         self.sent_at: dict[int, float] = {}
         self.round_trips = Samples()        # state sent -> its setpoint back, us
+        self._round_trip_us: float | None = None   # the newest one, not yet in round_trips
         self.stale = 0
         self.h = 0.0                        # control period, s (set by run)
         self.pacer: RealtimePacer | None = None   # the run's schedule (set by run)
@@ -283,8 +286,8 @@ class PlantNode:
             self.latest = sp
             self.setpoints = {sp.stamp_usec: sp}
             sent = self.sent_at.pop(sp.stamp_usec, None)
-            if sent is not None:
-                self.round_trips.add((time.perf_counter() - sent) * 1e6)
+            if sent is not None:               # counted once the next state is out (off the critical path)
+                self._round_trip_us = (time.perf_counter() - sent) * 1e6
 
     def _is_state_stamp(self, stamp: int) -> bool:
         """True when ``stamp`` [us] is the stamp of a step (as the setpoint type carries it)."""
@@ -350,6 +353,9 @@ class PlantNode:
         self.published = stamp
         self.sent_at = {stamp: time.perf_counter()}
         self.link.send_group(codec.STATE_GROUP, parts)
+        if self._round_trip_us is not None:
+            self.round_trips.add(self._round_trip_us)
+            self._round_trip_us = None
         return stamp
 
     # --- the setpoint timeout (real time) -------------------------------------------------
@@ -510,7 +516,8 @@ class PlantNode:
             if k == n_steps:
                 break
             try:
-                plant.set_inputs(cmd.u, *(float(v) for v in cmd.tau))
+                tau = cmd.tau
+                plant.set_inputs(cmd.u, tau[0], tau[1], tau[2])
                 plant.do_step(h)
             except FMUError as exc:
                 return True, f"plant rejected the step: {exc}"
@@ -573,7 +580,7 @@ class PlantNode:
             u, tau = vehicle.failsafe(self.cfg.failsafe, t - fs.t_fire_s, fs.psi_hold, y)
             return Command(u, tau, np.full(3, np.nan))
         if sp.tau is not None:
-            cmd = Command(sp.u, sp.tau, np.full(3, np.nan))
+            cmd = Command(sp.u, sp.tau, _NO_RATES)
         else:
             cmd = Command(sp.u, vehicle.rate_loop(sp.rates, sp.u, y, self.cfg.rate_time_constant_s), sp.rates)
         if self._blend is not None:
@@ -676,6 +683,9 @@ class PlantNode:
 
     def _extra(self, scenario: Scenario, wall0: float) -> dict:
         rt = self.round_trips
+        if self._round_trip_us is not None:      # the last step's (no state followed it)
+            rt.add(self._round_trip_us)
+            self._round_trip_us = None
         extra = {
             "transport": "mavlink", "mode": self.cfg.mode, "controller_mode": self.cfg.controller_mode,
             "wall_time_s": time.perf_counter() - wall0, "scenario": scenario.name,
