@@ -44,7 +44,10 @@ the next record, and on :meth:`Link.close` (which the nodes' ``with`` blocks rea
 exception, Ctrl-C and SIGTERM). A hard crash (SIGKILL, power loss) loses at most the unwritten
 block: less than :data:`TLOG_BLOCK_BYTES`, and only records from within ``tlog_block_s`` before
 the last one. ``tlog_block_s = 0`` writes every chunk's records at once (a crash loses nothing
-logged; ``helivs hil`` does this, a rehearsal of a real flight).
+logged; ``helivs hil`` does this, a rehearsal of a real flight). A datagram taken whole (:meth:`Link.expect_group`)
+is stamped when it is read and goes into the block with the next record or flush, so the tlog
+costs the control loop's critical path nothing; records sent are appended after their datagram
+is out; the tlog stays in order of time.
 """
 from __future__ import annotations
 
@@ -216,6 +219,9 @@ class Link:
         self._tlog = open(cfg.tlog, "ab") if cfg.tlog else None
         self._tlog_buf = bytearray()
         self._tlog_since = 0.0             # wall clock of the oldest record in _tlog_buf, s
+        #: whole datagrams taken (expect_group) whose records are not in _tlog_buf yet:
+        #: (wall clock of receipt, group, chunk, signed), written before any later record
+        self._tlog_later: list[tuple] = []
         self.rejections: collections.Counter[str] = collections.Counter()
         self.frames_sent = 0
         self.frames_received = 0
@@ -270,8 +276,8 @@ class Link:
             self.mav.send(m)
         frames, self._out.frames = self._out.frames, []
         self.frames_sent += len(frames)
-        self._log(frames)
         self.transport.send(b"".join(frames))
+        self._log(frames)
 
     def send_wire(self, *parts) -> None:
         """Pack ``parts``, each a (:class:`mavlink_bridge.wire.MessageWire`, values) pair (values
@@ -279,9 +285,9 @@ class Link:
         mavlink = self.mav
         frames = [w.pack(mavlink, values) for w, values in parts]
         self.frames_sent += len(frames)
+        self.transport.send(b"".join(frames))
         if self._tlog is not None:
             self._log(frames)
-        self.transport.send(b"".join(frames))
 
     def send_group(self, group: wire.FrameGroup, parts) -> None:
         """:meth:`send_wire` of ``parts``, which are ``group``'s messages in its order, packed
@@ -291,9 +297,9 @@ class Link:
             self.send_wire(*parts)
             return
         self.frames_sent += len(parts)
+        self.transport.send(chunk)
         if self._tlog is not None:
             self._log(group.frames(chunk, self._key is not None))
-        self.transport.send(chunk)
 
     def poll(self, timeout: float) -> list:
         """Wait up to ``timeout`` s for one chunk; return its accepted messages (maybe none)."""
@@ -410,7 +416,10 @@ class Link:
                     return None
         self.frames_received += len(group.wires)
         if self._tlog is not None:
-            self._log(group.frames(data, signed))
+            if self.cfg.tlog_block_s > 0:       # recorded at the next record or flush, stamped now
+                self._tlog_later.append((time.time(), group, data, signed))
+            else:
+                self._log(group.frames(data, signed))
         if self._confirm is not None:
             self._confirm()
         return values
@@ -482,7 +491,14 @@ class Link:
     def _log(self, frames: list[bytes]) -> None:
         if self._tlog is None or not frames:
             return
+        if self._tlog_later:
+            self._log_later()
         now = time.time()
+        self._append(now, frames)
+        if len(self._tlog_buf) >= TLOG_BLOCK_BYTES or now - self._tlog_since >= self.cfg.tlog_block_s:
+            self.flush()
+
+    def _append(self, now: float, frames) -> None:
         stamp = _TLOG_STAMP.pack(int(now * 1e6))
         buf = self._tlog_buf
         if not buf:
@@ -490,11 +506,17 @@ class Link:
         for f in frames:
             buf += stamp
             buf += f
-        if len(buf) >= TLOG_BLOCK_BYTES or now - self._tlog_since >= self.cfg.tlog_block_s:
-            self.flush()
+
+    def _log_later(self) -> None:
+        """Move the records of the datagrams taken whole into the buffer, with their own times."""
+        for now, group, chunk, signed in self._tlog_later:
+            self._append(now, group.frames(chunk, signed))
+        self._tlog_later.clear()
 
     def flush(self) -> None:
         """Write the tlog records still waiting (module docstring)."""
+        if self._tlog is not None and self._tlog_later:
+            self._log_later()
         if self._tlog is not None and self._tlog_buf:
             self._tlog.write(self._tlog_buf)
             self._tlog.flush()

@@ -202,3 +202,37 @@ def test_the_group_packer_writes_the_frames_the_message_packers_write(key):
     a.send_group(codec.STATE_GROUP, codec.state_fields(OUTPUTS, 1.002))                # one call
     got = [fast._ingest(a.transport._tx.get_nowait()) for _ in range(2)]
     assert [len(g) for g in got] == [3, 1] and fast.rejected == 0
+
+
+@pytest.mark.parametrize("block_s", [0.25, 0.0])
+def test_the_tlog_of_whole_datagrams_holds_the_frames_the_generic_path_logs_in_time_order(tmp_path, block_s):
+    """Whole datagrams are recorded late (at the next record or flush) but with their time of
+    receipt: the tlog holds the same frames in the same order as the generic path's, its
+    stamps never go back, and closing writes what was still waiting."""
+    tx = _sender()
+    logs = []
+    for whole in (True, False):
+        a, _ = MemoryTransport.pair()
+        path = tmp_path / f"{whole}.tlog"
+        link = Link(a, LinkConfig(*CONTROLLER, tlog=path, tlog_block_s=block_s))
+        link.expect_peer(VEHICLE)
+        if whole:
+            link.expect_group(codec.STATE_GROUP, VEHICLE)
+        logs.append((link, path))
+    for i in range(50):
+        chunk = _chunk(tx, codec.state_fields(OUTPUTS, 0.002 * (i + 1)))
+        for link, _ in logs:
+            link._ingest(chunk)
+            link.send(codec.heartbeat("controller"))
+    records = []
+    for link, path in logs:
+        link.close()
+        data, out, i = path.read_bytes(), [], 0
+        while i < len(data):
+            stamp = int.from_bytes(data[i:i + 8], "big")
+            n = 12 + data[i + 9] if data[i + 8] == 0xFD else 8 + data[i + 9]
+            out.append((stamp, data[i + 8:i + 8 + n]))
+            i += 8 + n
+        assert [s for s, _ in out] == sorted(s for s, _ in out)
+        records.append([f[:4] + f[5:] for _, f in out])    # frames, sequence byte aside
+    assert len(records[0]) == 50 * 4 and records[0] == records[1]
