@@ -51,6 +51,7 @@ BLOCK_ROWS = 64
 
 #: Bytes of the .npy header (format 1.0, padded): fixed, so it can be rewritten in place.
 _NPY_HEADER_BYTES = 128
+_NPY_MAGIC = b"\x93NUMPY\x01\x00" + (_NPY_HEADER_BYTES - 10).to_bytes(2, "little")
 
 
 class TrajectoryFile:
@@ -60,22 +61,28 @@ class TrajectoryFile:
     def __init__(self, path: Path, ncols: int):
         self.path, self.ncols, self.rows = Path(path), ncols, 0
         self._f = open(self.path, "wb")
+        self._fd = self._f.fileno()
         self._header()
+
+    def header(self, rows: int) -> bytes:
+        """The .npy 1.0 header of ``rows`` rows, byte for byte what
+        ``numpy.lib.format.write_array_header_1_0`` writes, padded to ``_NPY_HEADER_BYTES``."""
+        body = "{'descr': '<f8', 'fortran_order': False, 'shape': (%d, %d), }" % (rows, self.ncols)
+        pad = _NPY_HEADER_BYTES - 10 - len(body) - 1
+        if pad < 0:                                      # cannot happen below 1e80 rows
+            raise RuntimeError(f"npy header of {len(body) + 11} bytes")
+        return _NPY_MAGIC + (body + " " * pad + "\n").encode("latin1")
 
     def _header(self) -> None:
-        self._f.seek(0)
-        np.lib.format.write_array_header_1_0(
-            self._f, {"descr": "<f8", "fortran_order": False, "shape": (self.rows, self.ncols)})
-        if self._f.tell() != _NPY_HEADER_BYTES:          # cannot happen below 1e80 rows
-            raise RuntimeError(f"npy header of {self._f.tell()} bytes")
+        os.pwrite(self._fd, self.header(self.rows), 0)
 
     def append(self, block: np.ndarray) -> None:
-        """Append rows (n, ncols), then count them in the header (both reach the OS at once)."""
-        self._f.seek(0, os.SEEK_END)
-        self._f.write(np.ascontiguousarray(block, dtype="<f8").tobytes())
+        """Append rows (n, ncols), then count them in the header (two ``pwrite`` calls: the OS
+        has the rows before the header counts them)."""
+        os.pwrite(self._fd, np.ascontiguousarray(block, dtype="<f8").tobytes(),
+                  _NPY_HEADER_BYTES + 8 * self.ncols * self.rows)
         self.rows += len(block)
         self._header()
-        self._f.flush()
 
     def close(self) -> None:
         """Flush to disk and close (idempotent)."""

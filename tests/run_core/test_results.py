@@ -131,3 +131,18 @@ def test_targets_are_taken_and_nan_targets_rejected():
 def test_convergence_verdict(first, last, diverged, verdict):
     from run_core.results import convergence_verdict
     assert convergence_verdict(first, last, diverged) == verdict
+
+
+@pytest.mark.parametrize("rows", [0, 1, 63, 64, 30001, 10**6, 10**12])
+def test_the_npy_header_is_numpys_own(tmp_path, rows):
+    """TrajectoryFile writes the header numpy writes (format 1.0, same padding), so the file
+    numpy loads after every block is the one it would have written."""
+    import io
+
+    from run_core.results import COLUMNS, TrajectoryFile
+
+    f = TrajectoryFile(tmp_path / "t.npy", len(COLUMNS))
+    ref = io.BytesIO()
+    np.lib.format.write_array_header_1_0(ref, {"descr": "<f8", "fortran_order": False, "shape": (rows, len(COLUMNS))})
+    assert f.header(rows) == ref.getvalue()
+    f.close()
