@@ -81,32 +81,29 @@ class StateLimits:
     pixel_max_px: float = 1e6
 
 
+def _bounded_problem(values: tuple, maxima: tuple) -> str | None:
+    """``non_finite_state`` when a value is NaN or inf, ``state_out_of_range`` when one exceeds
+    its maximum in magnitude, else None."""
+    if not all(map(math.isfinite, values)):
+        return "non_finite_state"
+    for v, m in zip(values, maxima):
+        if abs(v) > m:
+            return "state_out_of_range"
+    return None
+
+
 def attitude_problem(roll: float, pitch: float, yaw: float, p: float, q: float, r: float,
                      limits: StateLimits) -> str | None:
     """Why ATTITUDE's fields (rad, rad/s) must not be used (:func:`state_problem`), or None."""
-    isfinite = math.isfinite
-    if not (isfinite(roll) and isfinite(pitch) and isfinite(yaw) and isfinite(p) and isfinite(q)
-            and isfinite(r)):
-        return "non_finite_state"
-    amax, rmax = limits.angle_max_rad, limits.rate_max_rad_s
-    if (abs(roll) > amax or abs(pitch) > amax or abs(yaw) > limits.yaw_max_rad
-            or abs(p) > rmax or abs(q) > rmax or abs(r) > rmax):
-        return "state_out_of_range"
-    return None
+    a, w = limits.angle_max_rad, limits.rate_max_rad_s
+    return _bounded_problem((roll, pitch, yaw, p, q, r), (a, a, limits.yaw_max_rad, w, w, w))
 
 
 def position_problem(x: float, y: float, z: float, vx: float, vy: float, vz: float,
                      limits: StateLimits) -> str | None:
     """Why LOCAL_POSITION_NED's fields (m, m/s) must not be used (:func:`state_problem`), or None."""
-    isfinite = math.isfinite
-    if not (isfinite(x) and isfinite(y) and isfinite(z) and isfinite(vx) and isfinite(vy)
-            and isfinite(vz)):
-        return "non_finite_state"
-    pmax, vmax = limits.position_max_m, limits.velocity_max_mps
-    if (abs(x) > pmax or abs(y) > pmax or abs(z) > pmax
-            or abs(vx) > vmax or abs(vy) > vmax or abs(vz) > vmax):
-        return "state_out_of_range"
-    return None
+    pm, vm = limits.position_max_m, limits.velocity_max_mps
+    return _bounded_problem((x, y, z, vx, vy, vz), (pm, pm, pm, vm, vm, vm))
 
 
 def features_problem(u, v, count: int, visible: int, limits: StateLimits) -> str | None:
