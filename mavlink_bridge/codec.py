@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
+from operator import le as _le
 from typing import NamedTuple
 
 import numpy as np
@@ -80,30 +82,39 @@ class StateLimits:
     velocity_max_mps: float = 1e3
     pixel_max_px: float = 1e6
 
+    @cached_property
+    def attitude_maxima(self) -> tuple[float, ...]:
+        """Largest magnitudes of ATTITUDE's roll, pitch, yaw, rollspeed, pitchspeed, yawspeed."""
+        a, w = self.angle_max_rad, self.rate_max_rad_s
+        return (a, a, self.yaw_max_rad, w, w, w)
+
+    @cached_property
+    def position_maxima(self) -> tuple[float, ...]:
+        """Largest magnitudes of LOCAL_POSITION_NED's x, y, z, vx, vy, vz."""
+        pm, vm = self.position_max_m, self.velocity_max_mps
+        return (pm, pm, pm, vm, vm, vm)
+
 
 def _bounded_problem(values: tuple, maxima: tuple) -> str | None:
     """``non_finite_state`` when a value is NaN or inf, ``state_out_of_range`` when one exceeds
     its maximum in magnitude, else None."""
+    if all(map(_le, map(abs, values), maxima)):       # one pass in C; NaN and inf fail it too
+        return None
     if not all(map(math.isfinite, values)):
         return "non_finite_state"
-    for v, m in zip(values, maxima):
-        if abs(v) > m:
-            return "state_out_of_range"
-    return None
+    return "state_out_of_range"
 
 
 def attitude_problem(roll: float, pitch: float, yaw: float, p: float, q: float, r: float,
                      limits: StateLimits) -> str | None:
     """Why ATTITUDE's fields (rad, rad/s) must not be used (:func:`state_problem`), or None."""
-    a, w = limits.angle_max_rad, limits.rate_max_rad_s
-    return _bounded_problem((roll, pitch, yaw, p, q, r), (a, a, limits.yaw_max_rad, w, w, w))
+    return _bounded_problem((roll, pitch, yaw, p, q, r), limits.attitude_maxima)
 
 
 def position_problem(x: float, y: float, z: float, vx: float, vy: float, vz: float,
                      limits: StateLimits) -> str | None:
     """Why LOCAL_POSITION_NED's fields (m, m/s) must not be used (:func:`state_problem`), or None."""
-    pm, vm = limits.position_max_m, limits.velocity_max_mps
-    return _bounded_problem((x, y, z, vx, vy, vz), (pm, pm, pm, vm, vm, vm))
+    return _bounded_problem((x, y, z, vx, vy, vz), limits.position_maxima)
 
 
 def features_problem(u, v, count: int, visible: int, limits: StateLimits) -> str | None:
@@ -149,6 +160,9 @@ _COUNT, _VISIBLE = STATE_GROUP.at(2, "count"), STATE_GROUP.at(2, "visible")
 def state_values_problem(v: tuple, limits: StateLimits) -> str | None:
     """:func:`state_problem` of the three messages of a :data:`STATE_GROUP` tuple ``v``, in their
     order (the first problem)."""
+    if (all(map(_le, map(abs, v[_ATT:_ATT + 6]), limits.attitude_maxima))        # the usual case:
+            and all(map(_le, map(abs, v[_POS:_POS + 6]), limits.position_maxima))):  # two C passes
+        return features_problem(v[_U:_U + MAX_FEATURES], v[_V:_V + MAX_FEATURES], v[_COUNT], v[_VISIBLE], limits)
     return (attitude_problem(*v[_ATT:_ATT + 6], limits) or position_problem(*v[_POS:_POS + 6], limits)
             or features_problem(v[_U:_U + MAX_FEATURES], v[_V:_V + MAX_FEATURES], v[_COUNT], v[_VISIBLE], limits))
 

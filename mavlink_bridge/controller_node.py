@@ -360,6 +360,7 @@ class ControllerNode:
                 "frames_received": self.link.frames_received, "rejected": self.link.rejected,
                 "rejections": dict(self.link.rejections), "foreign_heartbeats": self.link.foreign_heartbeats,
                 "events": list(self.events),
+                "busy_wait": getattr(self.link.transport, "busy_wait", lambda: None)(),
                 "clock_offset_s": self.clock_offset, "states_skipped": self.states_skipped,
                 "exit_status": self.status, "message": self.message}
 

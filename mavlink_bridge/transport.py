@@ -38,7 +38,8 @@ an odd slow step (the controller storing an image, a block of the trajectory wri
 blocked wait, not 100 (a sender into a blocked receiver pays its wake-up: a 167-byte ``sendto``
 took 25.6 us against 5.6 us into a spinning one, measured 2026-12-17). A datagram the spin caught after it had
 seen the socket empty sets :attr:`UdpTransport.idle_before`: nothing else was waiting behind it,
-so the link need not look again (:meth:`mavlink_bridge.link.Link.drain`).
+so the link need not look again (:meth:`mavlink_bridge.link.Link.drain`). The counts
+:attr:`UdpTransport.busy_wait` returns go into the run's summary (``busy_wait``, both ends).
 """
 from __future__ import annotations
 
@@ -143,6 +144,9 @@ class UdpTransport(_Closing):
         #: the datagram ``recv`` returned last came in a spin that had seen the socket empty
         #: first (so no other datagram was waiting behind it); False for every other read
         self.idle_before = False
+        #: busy waits (module docstring): spins that caught a datagram, spins that came back
+        #: empty, waits that blocked at once because of the back-off
+        self.spins_caught = self.spins_empty = self.waits_blocked = 0
 
     @property
     def address(self) -> tuple[str, int]:
@@ -169,14 +173,17 @@ class UdpTransport(_Closing):
         if self.spin_s > 0 and timeout > 0:
             if self._spin_skip:
                 self._spin_skip -= 1
+                self.waits_blocked += 1
             else:
                 got = self._spin(min(self.spin_s, timeout))
                 timeout -= min(self.spin_s, timeout)     # what is left of it for the blocking wait
                 if got is None:
+                    self.spins_empty += 1
                     self._backoff = self._spin_skip = min(2 * self._backoff + 1, SPIN_BACKOFF)
                     if timeout <= 0:
                         return None
                 else:
+                    self.spins_caught += 1
                     self._backoff //= 2
         if got is None:
             if timeout > 0 and not self._poller.poll(timeout * 1e3):
@@ -193,6 +200,15 @@ class UdpTransport(_Closing):
             return b""
         self.source = addr
         return data
+
+    def busy_wait(self) -> dict | None:
+        """How the busy waits went (JSON-ready): ``spin_s`` and the counts of spins that caught
+        their datagram, spins that came back empty and waits that blocked at once (back-off);
+        None when the busy wait is off."""
+        if self.spin_s <= 0:
+            return None
+        return {"spin_s": self.spin_s, "caught": self.spins_caught, "empty": self.spins_empty,
+                "blocked": self.waits_blocked}
 
     def _spin(self, duration: float):
         """Non-blocking ``recvfrom`` retried for up to ``duration`` s: (data, address) or None

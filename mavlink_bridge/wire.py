@@ -101,12 +101,13 @@ class MessageWire:
             n = lengths[name]
             flat[name] = (start, n)
             start += max(n, 1)
-        args = [f"a{i}" for i in range(len(self.fields))]
-        wire = []
+        #: the wire-order values as (argument index in :attr:`fields` order, array index or None)
+        self._terms = []
         for name in cls.ordered_fieldnames:
-            a, n = args[self.fields.index(name)], flat[name][1]
-            wire.extend([f"{a}[{j}]" for j in range(n)] if n else [a])
-        self._flatten = _generated("flatten", args, "(" + ", ".join(wire) + ",)")
+            i, n = self.fields.index(name), flat[name][1]
+            self._terms.extend([(i, j) for j in range(n)] if n else [(i, None)])
+        self._flatten = _generated("flatten", [f"a{i}" for i in range(len(self.fields))],
+                                   "(" + ", ".join(self.terms("a{}")) + ",)")
         # the attributes pymavlink's decode gives the message object, from the unpacked tuple t
         attrs = []
         for name in self.fields:
@@ -119,6 +120,11 @@ class MessageWire:
         self._attributes = _generated("attributes", ["t", "frame", "end"], "{" + ", ".join(attrs) + "}", {
             "FIELDNAMES": cls.fieldnames, "TYPE": cls.msgname, "INSTANCE_FIELD": cls.instance_field,
             "INSTANCE_OFFSET": cls.instance_offset})
+
+    def terms(self, arg: str) -> list[str]:
+        """The wire-order values as Python expressions, ``arg.format(i)`` naming the value of
+        the i-th field (:attr:`fields` order): code generation of the packers."""
+        return [arg.format(i) + ("" if j is None else f"[{j}]") for i, j in self._terms]
 
     def pack(self, mavlink, values: tuple) -> bytes:
         """One frame of this message with ``values`` (XML field order), as ``mavlink.send`` would
@@ -200,6 +206,29 @@ class FrameGroup:
         #: where each frame starts in a chunk, unsigned (False) and signed (True)
         self.starts = {signed: tuple(a + 13 * i * signed for i, (a, _) in enumerate(self._spans))
                        for signed in (False, True)}
+        self._pack_unsigned = self._generate_unsigned_packer()
+
+    def _generate_unsigned_packer(self):
+        """``pack_unsigned(buf, seq, src, comp, parts) -> bytes | None``: the unsigned chunk in
+        straight-line code, headers and payloads in one ``struct`` call (the generic loop of
+        :meth:`pack` costs ~2x as much; it stays for signed chunks)."""
+        fmt, values, lines = "<", [], []
+        for k, (w, (a, e)) in enumerate(zip(self.wires, self._spans)):
+            fmt += _HEADER.format.lstrip("<") + w._struct.format.lstrip("<") + "2x"
+            values += ["253", str(w._size), "0", "0", f"(seq + {k}) & 255" if k else "seq", "src", "comp",
+                       str(w._id_lo), str(w._id_hi)] + w.terms(f"p{k}[{{}}]")
+            lines.append(f"    p{k} = parts[{k}][1]")
+        body = [f"    if not buf[{a + 9 + w._size}]:\n        return None" for w, (a, _) in zip(self.wires, self._spans)]
+        crcs = [f"    c = crc(E{k}, crc(buf[{a + 1}:{e}], 0xFFFF))\n    buf[{e}] = c & 255\n    buf[{e + 1}] = c >> 8"
+                for k, (a, e) in enumerate(self._spans)]
+        code = ("def pack_unsigned(buf, seq, src, comp, parts):\n" + "\n".join(lines)
+                + f"\n    pack_into(buf, 0, {', '.join(values)})\n" + "\n".join(body) + "\n"
+                + "\n".join(crcs) + "\n    return bytes(buf)\n")
+        packer = struct.Struct(fmt)
+        assert packer.size == self._unpackers[False].size
+        scope = {"pack_into": packer.pack_into, "crc": mcrf4xx} | {f"E{k}": w.crc_extra for k, w in enumerate(self.wires)}
+        exec(code, scope)  # noqa: S102 - built from mavgen's tables, as _generated
+        return scope["pack_unsigned"]
 
     def size(self, signed: bool) -> int:
         """Bytes of the whole chunk."""
@@ -251,6 +280,14 @@ class FrameGroup:
         signing = mavlink.signing
         sign = bool(signing.sign_outgoing)
         buf = self._buffers[sign]
+        if not sign:
+            chunk = self._pack_unsigned(buf, mavlink.seq, mavlink.srcSystem, mavlink.srcComponent, parts)
+            if chunk is not None:
+                n = len(self.wires)
+                mavlink.seq = (mavlink.seq + n) % 256
+                mavlink.total_packets_sent += n
+                mavlink.total_bytes_sent += len(chunk)
+            return chunk
         flat = ()
         for w, values in parts:
             flat += w._flatten(*values)

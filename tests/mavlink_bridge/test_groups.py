@@ -191,9 +191,13 @@ def test_the_group_packer_writes_the_frames_the_message_packers_write(key):
         for group, parts in ((codec.STATE_GROUP, codec.state_fields(out, 0.002 * i)),
                              (codec.REPLY_GROUPS["torque"], (
                                  codec.setpoint_fields(cmd, 2000 * i, "torque", limits, VEHICLE),
+                                 codec.diagnostics_fields((rng.random(), rng.random(), 1.0, 2.0), 2000 * i))),
+                             (codec.REPLY_GROUPS["rate"], (
+                                 codec.setpoint_fields(cmd, 2000 * i, "rate", limits, VEHICLE),
                                  codec.diagnostics_fields((rng.random(), rng.random(), 1.0, 2.0), 2000 * i)))):
             assert group.pack(a.mav, parts) == b"".join(w.pack(b.mav, v) for w, v in parts)
-            assert (a.mav.seq, a.mav.signing.timestamp) == (b.mav.seq, b.mav.signing.timestamp)
+            assert ((a.mav.seq, a.mav.signing.timestamp, a.mav.total_packets_sent, a.mav.total_bytes_sent)
+                    == (b.mav.seq, b.mav.signing.timestamp, b.mav.total_packets_sent, b.mav.total_bytes_sent))
     before = a.mav.seq, a.mav.signing.timestamp, a.mav.total_bytes_sent
     assert codec.STATE_GROUP.pack(a.mav, codec.state_fields({**OUTPUTS, "r": 0.0}, 1.0)) is None
     assert (a.mav.seq, a.mav.signing.timestamp, a.mav.total_bytes_sent) == before

@@ -191,6 +191,11 @@ def test_the_spin_backs_off_one_wait_after_one_empty_spin_and_up_to_spin_backoff
         for _ in range(3):                       # one slow step: one blocked wait, then spinning
             calls.append(rx.recv(0.0005))
         assert spun[-2:] == [560, 562]
+        # what the run's summary reports as busy_wait: 8 + 2 empty spins, the 232 spins of the
+        # second part caught their datagram, the other 292 + 28 + 1 waits blocked at once
+        assert rx.busy_wait() == {"spin_s": 0.0002, "caught": 232, "empty": 10, "blocked": 321}
+        rx.spin_s = 0.0
+        assert rx.busy_wait() is None
     finally:
         tx.close()
         rx.close()

@@ -48,6 +48,11 @@ def test_every_run_completes_with_a_clean_link(runs):
         timing = s["controller_timing"]              # measured in the controller process / thread
         assert timing["step_us"]["n"] == s["steps"] + 1, name
         assert 0 < timing["step_us"]["p50"] <= timing["compute_us"]["p50"], name
+        if name.startswith("udp"):               # both ends busy-wait; every step waits at least once
+            for bw in (s["busy_wait"], timing["busy_wait"]):
+                assert bw["spin_s"] > 0 and bw["caught"] + bw["empty"] + bw["blocked"] >= s["steps"], name
+        else:
+            assert "busy_wait" not in s and timing["busy_wait"] is None, name
         assert json.loads((d / "summary.json").read_text()) == s
         assert (d / "link.tlog").stat().st_size > 0 and list(d.glob("*.png"))
 
