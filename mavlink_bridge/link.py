@@ -235,7 +235,7 @@ class Link:
         #: start of a frame still arriving
         self._rx: dict = {}
         self._confirm = getattr(transport, "confirm_source", None)
-        self._group: tuple | None = None   # (FrameGroup, its sender's (system, component)): expect_group
+        self._group: tuple | None = None   # (FrameGroup, its sender (system, component), those as bytes): expect_group
         if hasattr(transport, "on_reject"):
             transport.on_reject = self.reject
         if hasattr(transport, "on_stream_closed"):
@@ -268,7 +268,8 @@ class Link:
         messages, after the checks the generic path makes (CRC, ids, signature, freshness) and
         with the same bookkeeping (counts, tlog, peer binding). Any other datagram, and one of
         these that fails a check, goes the generic way. None: no group."""
-        self._group = None if group is None else (group, (int(source[0]), int(source[1])))
+        self._group = None if group is None else (group, (int(source[0]), int(source[1])),
+                                                  bytes((int(source[0]), int(source[1]))))
 
     def send(self, *msgs) -> None:
         """Encode ``msgs`` (pymavlink objects) and send them as one chunk."""
@@ -397,14 +398,11 @@ class Link:
     def _take(self, data: bytes) -> tuple | None:
         """The values of ``data`` when it is the expected group (:meth:`expect_group`) and
         passes every check of :meth:`_check`, else None with nothing recorded."""
-        group, (src, comp) = self._group
+        group, (src, comp), ids = self._group
         signed = self._key is not None
-        values = group.unpack(data, signed)
+        values = group.unpack(data, signed, ids)
         if values is None:
             return None
-        for a in group.starts[signed]:
-            if data[a + 5] != src or data[a + 6] != comp:
-                return None
         if self.peer_ids is not None and (src, comp) not in self.peer_ids:
             return None
         if signed:

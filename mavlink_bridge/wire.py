@@ -207,6 +207,23 @@ class FrameGroup:
         self.starts = {signed: tuple(a + 13 * i * signed for i, (a, _) in enumerate(self._spans))
                        for signed in (False, True)}
         self._pack_unsigned = self._generate_unsigned_packer()
+        self._unpack_unsigned = self._generate_unsigned_reader()
+
+    def _generate_unsigned_reader(self):
+        """``unpack_unsigned(chunk, ids) -> tuple | None``: :meth:`unpack` of an unsigned chunk
+        in straight-line code (the loop costs ~1.5x as much; it stays for signed chunks)."""
+        lines = ["def unpack_unsigned(chunk, ids):", f"    if len(chunk) != {self.size(False)}:", "        return None"]
+        for k, (w, (a, e)) in enumerate(zip(self.wires, self._spans)):
+            lines += [f"    if (chunk[{a}:{a + 3}] != H{k} or chunk[{a + 7}:{a + 10}] != M{k}"
+                      f" or (ids is not None and chunk[{a + 5}:{a + 7}] != ids)",
+                      f"            or crc(E{k}, crc(chunk[{a + 1}:{e}], 0xFFFF)) != chunk[{e}] | (chunk[{e + 1}] << 8)):",
+                      "        return None"]
+        lines.append("    return unpack(chunk)")
+        scope = {"unpack": self._unpackers[False].unpack, "crc": mcrf4xx}
+        for k, (w, (head, mid)) in enumerate(zip(self.wires, self._heads)):
+            scope |= {f"H{k}": head + b"\0", f"M{k}": mid, f"E{k}": w.crc_extra}
+        exec("\n".join(lines) + "\n", scope)  # noqa: S102 - built from mavgen's tables, as _generated
+        return scope["unpack_unsigned"]
 
     def _generate_unsigned_packer(self):
         """``pack_unsigned(buf, seq, src, comp, parts) -> bytes | None``: the unsigned chunk in
@@ -251,11 +268,13 @@ class FrameGroup:
         extra = 13 if signed else 0
         return [chunk[a:a + 12 + w._size + extra] for w, a in zip(self.wires, self.starts[signed])]
 
-    def unpack(self, chunk: bytes, signed: bool) -> tuple | None:
+    def unpack(self, chunk: bytes, signed: bool, ids: bytes | None = None) -> tuple | None:
         """All fields of all frames, each message's in wire order with arrays expanded (the
         order of the dialect's ``unpacker``), or None when ``chunk`` is not this group
         (class docstring). ``signed``: every frame must carry a signature block (not checked
-        here)."""
+        here). ``ids``: ``bytes((system, component))`` every frame must come from (None: any)."""
+        if not signed:
+            return self._unpack_unsigned(chunk, ids)
         s = self._unpackers[signed]
         if len(chunk) != s.size:
             return None
@@ -263,7 +282,8 @@ class FrameGroup:
         shift = 0
         for w, (a, e), (head, mid) in zip(self.wires, self._spans, self._heads):
             a, e = a + shift, e + shift
-            if chunk[a:a + 2] != head or chunk[a + 2] != flag or chunk[a + 7:a + 10] != mid:
+            if (chunk[a:a + 2] != head or chunk[a + 2] != flag or chunk[a + 7:a + 10] != mid
+                    or (ids is not None and chunk[a + 5:a + 7] != ids)):
                 return None
             if mcrf4xx(w.crc_extra, mcrf4xx(chunk[a + 1:e], 0xFFFF)) != chunk[e] | (chunk[e + 1] << 8):
                 return None
