@@ -275,20 +275,18 @@ class FrameGroup:
         here). ``ids``: ``bytes((system, component))`` every frame must come from (None: any)."""
         if not signed:
             return self._unpack_unsigned(chunk, ids)
-        s = self._unpackers[signed]
+        s = self._unpackers[True]
         if len(chunk) != s.size:
             return None
-        flag = _SIGNED if signed else 0
         shift = 0
         for w, (a, e), (head, mid) in zip(self.wires, self._spans, self._heads):
             a, e = a + shift, e + shift
-            if (chunk[a:a + 2] != head or chunk[a + 2] != flag or chunk[a + 7:a + 10] != mid
+            if (chunk[a:a + 2] != head or chunk[a + 2] != _SIGNED or chunk[a + 7:a + 10] != mid
                     or (ids is not None and chunk[a + 5:a + 7] != ids)):
                 return None
             if mcrf4xx(w.crc_extra, mcrf4xx(chunk[a + 1:e], 0xFFFF)) != chunk[e] | (chunk[e + 1] << 8):
                 return None
-            if signed:
-                shift += 13
+            shift += 13
         return s.unpack(chunk)
 
     def pack(self, mavlink, parts) -> bytes | None:
@@ -308,25 +306,23 @@ class FrameGroup:
                 mavlink.total_packets_sent += n
                 mavlink.total_bytes_sent += len(chunk)
             return chunk
-        flat = ()
+        flat = ()                                     # signed: frame by frame after one struct call
         for w, values in parts:
             flat += w._flatten(*values)
-        self._unpackers[sign].pack_into(buf, 0, *flat)
-        starts = self.starts[sign]
+        self._unpackers[True].pack_into(buf, 0, *flat)
+        starts = self.starts[True]
         for w, a in zip(self.wires, starts):
             if not buf[a + 9 + w._size]:
                 return None
         seq, src, comp = mavlink.seq, mavlink.srcSystem, mavlink.srcComponent
-        flags = _SIGNED if sign else 0
         for i, (w, a) in enumerate(zip(self.wires, starts)):
             e = a + 10 + w._size
-            _HEADER.pack_into(buf, a, 253, w._size, flags, 0, (seq + i) % 256, src, comp, w._id_lo, w._id_hi)
+            _HEADER.pack_into(buf, a, 253, w._size, _SIGNED, 0, (seq + i) % 256, src, comp, w._id_lo, w._id_hi)
             _CRC.pack_into(buf, e, mcrf4xx(w.crc_extra, mcrf4xx(buf[a + 1:e], 0xFFFF)))
-            if sign:
-                buf[e + 2] = signing.link_id
-                buf[e + 3:e + 9] = (signing.timestamp & 0xFFFFFFFFFFFF).to_bytes(6, "little")
-                buf[e + 9:e + 15] = _sha256(signing.secret_key + buf[a:e + 9]).digest()[:6]
-                signing.timestamp += 1
+            buf[e + 2] = signing.link_id
+            buf[e + 3:e + 9] = (signing.timestamp & 0xFFFFFFFFFFFF).to_bytes(6, "little")
+            buf[e + 9:e + 15] = _sha256(signing.secret_key + buf[a:e + 9]).digest()[:6]
+            signing.timestamp += 1
         n = len(self.wires)
         mavlink.seq = (seq + n) % 256
         mavlink.total_packets_sent += n
