@@ -136,10 +136,11 @@ class _FaultThread(threading.Thread):
         for f in self.faults:
             if not self._wait_until_sim(f.t_s):
                 return
+            t_kill = self._now()        # when the signal goes: reaping the process can take long on a loaded machine
             pid = self.peers.kill()
-            self.events.append({"t_s": self._now(), "event": "controller_killed", "source": "hil",
+            self.events.append({"t_s": t_kill, "event": "controller_killed", "source": "hil",
                                 "detail": f"SIGKILL to controller process {pid} ({f.kind}@{f.t_s:g})"})
-            log.warning("t = %.3f s: controller process %s killed", self._now(), pid)
+            log.warning("t = %.3f s: controller process %s killed", t_kill, pid)
             if f.kind == "restart":
                 if not self._wait_until_sim(f.t_s + f.restart_after_s):
                     return

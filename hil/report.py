@@ -139,7 +139,8 @@ def build_report(scenario, cfg: HilConfig, summary: dict, imp: ImpairedTransport
         ctrl.append({"process": i, "pid": p.get("pid"), "exit_code": p.get("controller_exit_code"),
                      "message": p.get("controller_message"), "steps": st.get("steps"),
                      "compute_us": st.get("compute_us"), "step_us": st.get("step_us"),
-                     "compute_cpu_us": st.get("compute_cpu_us"), "states_skipped": st.get("states_skipped"),
+                     "compute_cpu_us": st.get("compute_cpu_us"), "off_cpu_us": st.get("off_cpu_us"),
+                     "states_skipped": st.get("states_skipped"),
                      "frames_sent": st.get("frames_sent"), "frames_received": st.get("frames_received"),
                      "rejected": st.get("rejected"), "rejections": st.get("rejections"),
                      "clock_offset_s": st.get("clock_offset_s"), "stats_file_found": bool(st)})
@@ -147,6 +148,7 @@ def build_report(scenario, cfg: HilConfig, summary: dict, imp: ImpairedTransport
     period_us = h / K * 1e6
     comp = main.get("compute_us")
     cpu = main.get("compute_cpu_us")
+    off = main.get("off_cpu_us")
     late = (rt.get("lateness_us") or {}).get("p99")
     timing = {
         "speed": K, "period_s": h, "wall_period_us": period_us,
@@ -158,11 +160,14 @@ def build_report(scenario, cfg: HilConfig, summary: dict, imp: ImpairedTransport
         "controller_compute_us": comp, "controller_step_us": main.get("step_us"),
         "compute_p99_under_period": (comp["p99"] < period_us) if comp else None,
         "compute_max_under_period": (comp["max"] < period_us) if comp else None,
-        "controller_compute_cpu_us": cpu,
+        "controller_compute_cpu_us": cpu, "controller_off_cpu_us": off,
         "compute_cpu_p99_under_period": (cpu["p99"] < period_us) if cpu else None,
-        # did the machine deliver real time? the plant's own pacing says: no slip, and 99 % of its
-        # steps started less than one wall-clock period late (else other work had the CPU)
-        "schedule_kept": (rt.get("slips") == 0 and late is not None and late < period_us) if rt else None,
+        # did the machine deliver real time to both processes? the plant's own pacing says: no
+        # slip, and 99 % of its steps started less than one wall-clock period late; the
+        # controller's: 99 % of its steps waited less than half a period for a CPU (else other
+        # work had the CPU)
+        "schedule_kept": (rt.get("slips") == 0 and late is not None and late < period_us
+                          and (off is None or off["p99"] < 0.5 * period_us)) if rt else None,
     }
     # messages
     istats = imp.report()

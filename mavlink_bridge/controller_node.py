@@ -165,7 +165,10 @@ class ControllerNode:
         self.compute_cpu_us = Samples()      # the same span in CPU time of this thread, us (not
                                              # lengthened by other processes taking the CPU)
         self.step_us = Samples()             # per step: controller.step + trace/diagnostics alone, us
-        self._over = {"compute_us": 0, "compute_cpu_us": 0, "step_us": 0}   # steps longer than the period
+        self.off_cpu_us = Samples()          # per step: compute_us - compute_cpu_us, the time this thread
+                                             # waited for a CPU (other processes had it), us
+        #: steps longer than the period, per statistic
+        self._over = {"compute_us": 0, "compute_cpu_us": 0, "step_us": 0, "off_cpu_us": 0}
         self.events: list[dict] = BoundedLog()
         self.clock_offset = 0.0              # s the controller's clock lags the stamps (max_gap_s)
         self.feature_visible: bool | None = None
@@ -319,8 +322,10 @@ class ControllerNode:
             self.link.send_group(codec.REPLY_GROUPS[self.cfg.mode], reply)   # one chunk: the setpoint, then its diagnostics
         else:
             self.link.send_wire(*reply)
-        self._time("compute_us", (time.perf_counter() - t0) * 1e6)
-        self._time("compute_cpu_us", (time.thread_time() - c0) * 1e6)
+        wall, cpu = (time.perf_counter() - t0) * 1e6, (time.thread_time() - c0) * 1e6
+        self._time("compute_us", wall)
+        self._time("compute_cpu_us", cpu)
+        self._time("off_cpu_us", max(wall - cpu, 0.0))
         self._time("step_us", (t2 - t1) * 1e6)
         self.last_stamp, self.last_reply = stamp, reply
         self.steps += 1
@@ -355,7 +360,7 @@ class ControllerNode:
         return {"pid": os.getpid(), "started_unix_s": self._wall0, "steps": self.steps,
                 "last_stamp_s": self.last_stamp / 1e6 if self.last_stamp >= 0 else None,
                 "period_s": self.cfg.period_s, "compute_us": pct("compute_us"),
-                "compute_cpu_us": pct("compute_cpu_us"),
+                "compute_cpu_us": pct("compute_cpu_us"), "off_cpu_us": pct("off_cpu_us"),
                 "step_us": pct("step_us"), "frames_sent": self.link.frames_sent,
                 "frames_received": self.link.frames_received, "rejected": self.link.rejected,
                 "rejections": dict(self.link.rejections), "foreign_heartbeats": self.link.foreign_heartbeats,

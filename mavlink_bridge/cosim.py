@@ -18,7 +18,8 @@ HEARTBEAT, then its whole group is terminated, then killed. Its output goes to D
 its statistics (:meth:`ControllerNode.stats`) to DIR/controller_stats.json at its exit (no
 periodic snapshots: they would stall the loop; a killed controller leaves none); summary.json gets
 their timing as ``controller_timing`` (``step_us``: the controller library's calls per step,
-``compute_us`` / ``compute_cpu_us``: complete state in -> setpoint sent; percentiles in us;
+``compute_us`` / ``compute_cpu_us``: complete state in -> setpoint sent, wall clock / CPU time of
+its thread; ``off_cpu_us``: their difference per step, the time it waited for a CPU; percentiles in us;
 ``busy_wait``: the controller end's :meth:`UdpTransport.busy_wait`, None when it does not spin).
 """
 from __future__ import annotations
@@ -51,7 +52,7 @@ CONTROLLER_IDS = (1, mav.MAV_COMP_ID_ONBOARD_COMPUTER)
 SERIAL_BAUD = 921600
 
 
-_TIMING = ("step_us", "compute_us", "compute_cpu_us", "busy_wait")
+_TIMING = ("step_us", "compute_us", "compute_cpu_us", "off_cpu_us", "busy_wait")
 
 
 def controller_timing(stats: dict | None) -> dict | None:

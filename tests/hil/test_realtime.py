@@ -8,7 +8,8 @@ largest over the first 3 s (measured ~0.38 without faults).
 
 On a busy machine (other work on both cores) these tests judge what the machine achieved. The
 report's ``timing.schedule_kept`` says whether it delivered real time (the plant's own pacing: no
-slip and 99 % of its steps less than one wall-clock period late). Always checked: convergence,
+slip and 99 % of its steps less than one wall-clock period late; the controller's 99 % of steps
+waiting less than half a period for a CPU). Always checked: convergence,
 the achieved pace, the controller's cost per step in its own CPU time (which other processes
 cannot lengthen) under the period, every published state answered or superseded by a newer one,
 a link that lost nothing, every failsafe recovered. Only when the schedule was kept: the
@@ -61,6 +62,8 @@ def test_realtime_k1_over_the_serial_pty_at_921600_baud(scenario, tmp_path):
     comp, cpu = tm["controller_compute_us"], tm["controller_compute_cpu_us"]
     assert comp["n"] == cpu["n"] == ctl["steps"] and comp["p50"] <= comp["p99"] <= comp["max"]
     assert cpu["p99"] < 2000.0 and tm["compute_cpu_p99_under_period"], cpu        # its own cost, always
+    off = tm["controller_off_cpu_us"]           # per step wall - CPU: never more than the wall figure
+    assert off["n"] == comp["n"] and 0.0 <= off["p50"] <= comp["p50"] and off["p99"] <= comp["p99"], off
     # every state the plant published was answered, or superseded by a newer one before it could be
     assert ctl["steps"] + ctl["states_skipped"] >= summary["steps"], ctl
     assert tm["interval_jitter_us"]["p99_abs"] > 0 and tm["lateness_us"]["median"] < 2000
