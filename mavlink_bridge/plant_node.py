@@ -701,9 +701,9 @@ class PlantNode:
             "round_trip_us": ({"median": rt.median(), "p99": rt.percentile(99), "n": rt.n} if rt else None),
             "failsafe": self._failsafe_summary(),
         }
-        busy = getattr(self.link.transport, "busy_wait", None)
-        if busy is not None and busy() is not None:
-            extra["busy_wait"] = busy()
+        busy = getattr(self.link.transport, "busy_wait", lambda: None)()
+        if busy is not None:
+            extra["busy_wait"] = busy
         peer_changes = getattr(self.link.transport, "peer_changes", None)
         if peer_changes is not None:
             extra["peer_changes"] = peer_changes

@@ -39,7 +39,7 @@ blocked wait, not 100 (a sender into a blocked receiver pays its wake-up: a 167-
 took 25.6 us against 5.6 us into a spinning one, measured 2026-12-17). A datagram the spin caught after it had
 seen the socket empty sets :attr:`UdpTransport.idle_before`: nothing else was waiting behind it,
 so the link need not look again (:meth:`mavlink_bridge.link.Link.drain`). The counts
-:attr:`UdpTransport.busy_wait` returns go into the run's summary (``busy_wait``, both ends).
+:meth:`UdpTransport.busy_wait` returns go into the run's summary (``busy_wait``, both ends).
 """
 from __future__ import annotations
 
