@@ -160,10 +160,8 @@ _COUNT, _VISIBLE = STATE_GROUP.at(2, "count"), STATE_GROUP.at(2, "visible")
 def state_values_problem(v: tuple, limits: StateLimits) -> str | None:
     """:func:`state_problem` of the three messages of a :data:`STATE_GROUP` tuple ``v``, in their
     order (the first problem)."""
-    if (all(map(_le, map(abs, v[_ATT:_ATT + 6]), limits.attitude_maxima))        # the usual case:
-            and all(map(_le, map(abs, v[_POS:_POS + 6]), limits.position_maxima))):  # two C passes
-        return features_problem(v[_U:_U + MAX_FEATURES], v[_V:_V + MAX_FEATURES], v[_COUNT], v[_VISIBLE], limits)
-    return (attitude_problem(*v[_ATT:_ATT + 6], limits) or position_problem(*v[_POS:_POS + 6], limits)
+    return (_bounded_problem(v[_ATT:_ATT + 6], limits.attitude_maxima)           # attitude_problem
+            or _bounded_problem(v[_POS:_POS + 6], limits.position_maxima)     # position_problem
             or features_problem(v[_U:_U + MAX_FEATURES], v[_V:_V + MAX_FEATURES], v[_COUNT], v[_VISIBLE], limits))
 
 
