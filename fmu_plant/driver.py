@@ -201,11 +201,18 @@ class Plant:
         comp = c_void_p(self._fmu.component)
         self._comp = comp
 
-        def fn(name: str, argtypes: list, restype=c_int):  # noqa: ANN001, ANN202
+        def fn(name: str, argtypes: list | None, restype=c_int):  # noqa: ANN001, ANN202
             f = dll[name]  # a fresh function object (FMPy's cached one keeps its own argtypes)
             f.argtypes = argtypes
             f.restype = restype
             return f
+
+        def hot(name: str, *args):  # noqa: ANN202
+            """``name`` bound to ``args``, ctypes objects of the C parameter types built here once
+            (no argtypes: ctypes converts nothing per call, half the cost of a typed call;
+            the arrays and the c_double time / step are refreshed in place by the caller)."""
+            f = fn(name, None)
+            return lambda: f(*args)
 
         a = self._api
         vrp, dp = POINTER(c_uint), POINTER(c_double)
@@ -260,6 +267,18 @@ class Plant:
         self._vec = np.zeros(len(real_out) + len(bool_out))
         self._vec_ptr = self._vec.ctypes.data_as(POINTER(c_double))
         self._n_real = len(real_out)
+        # the hot path's four calls (set_inputs, do_step, output_vector), bound to their buffers
+        self._step_t, self._step_h = c_double(), c_double()
+        n_in = (self._n4,) * (self.fmi_version == 3)       # FMI 3.0: nValues after the array
+        n_out, n_bout = ((self._n_out,), (self._n_bout,)) if self.fmi_version == 3 else ((), ())
+        self._hot_set_inputs = hot(a["SetReal"], comp, self._in_vr, self._n4, self._in_buf, *n_in)
+        self._hot_get_real = hot(a["GetReal"], comp, self._out_vr, self._n_out, self._vec_ptr, *n_out)
+        self._hot_get_bool = hot(a["GetBoolean"], comp, self._bout_vr, self._n_bout, self._bout_buf, *n_bout)
+        if self.interface == "cs":
+            step_args = (comp, self._step_t, self._step_h, c_int(1) if self.fmi_version == 2 else c_bool(True))
+            if self.fmi_version == 3:
+                step_args += (p_ev, p_term, p_early, p_last)
+            self._hot_do_step = hot(a["DoStep"], *step_args)
         self._one_ibuf = (bool_t * 1)()
         self._n1 = c_size_t(1)
         nx = len(STATE_NAMES)
@@ -375,7 +394,7 @@ class Plant:
         del self._log[:]
         b = self._in_buf
         b[0], b[1], b[2], b[3] = u, tau_x, tau_y, tau_z
-        status = self._raw_set_real(self._comp, self._in_vr, self._n4, b)
+        status = self._hot_set_inputs()
         if status:
             self._check(self._api["SetReal"], status)
 
@@ -383,7 +402,8 @@ class Plant:
         """Advance the plant by h seconds with the inputs held."""
         if self.interface == "cs":
             del self._log[:]
-            status = self._raw_do_step(self._comp, self._time, h, 1)
+            self._step_t.value, self._step_h.value = self._time, h
+            status = self._hot_do_step()
             if status:
                 self._check(self._api["DoStep"], status)
             self._time += h
@@ -399,10 +419,10 @@ class Plant:
         ``visible`` as 0.0 / 1.0), read into one array that is refreshed in place: the same
         array object on every call (copy it to keep a value). The loops' fast path: no dict."""
         del self._log[:]
-        status = self._raw_get_real(self._comp, self._out_vr, self._n_out, self._vec_ptr)
+        status = self._hot_get_real()
         if status:
             self._check(self._api["GetReal"], status)
-        status = self._raw_get_bool(self._comp, self._bout_vr, self._n_bout, self._bout_buf)
+        status = self._hot_get_bool()
         if status:
             self._check(self._api["GetBoolean"], status)
         v, n = self._vec, self._n_real
