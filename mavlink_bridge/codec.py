@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import cached_property
+from operator import itemgetter
 from operator import le as _le
 from typing import NamedTuple
 
@@ -94,6 +95,12 @@ class StateLimits:
         pm, vm = self.position_max_m, self.velocity_max_mps
         return (pm, pm, pm, vm, vm, vm)
 
+    @cached_property
+    def state_maxima(self) -> tuple[float, ...]:
+        """attitude_maxima, position_maxima, then pixel_max_px for the first feature's u and v
+        (the order of :data:`_STATE_BOUNDED`)."""
+        return self.attitude_maxima + self.position_maxima + (self.pixel_max_px,) * 2
+
 
 def _bounded_problem(values: tuple, maxima: tuple) -> str | None:
     """``non_finite_state`` when a value is NaN or inf, ``state_out_of_range`` when one exceeds
@@ -157,9 +164,17 @@ _T_ATT, _T_POS, _T_FEAT = STATE_GROUP.at(0, "time_boot_ms"), STATE_GROUP.at(1, "
 _COUNT, _VISIBLE = STATE_GROUP.at(2, "count"), STATE_GROUP.at(2, "visible")
 
 
+#: the values of a STATE_GROUP tuple whose magnitudes :attr:`StateLimits.state_maxima` bound:
+#: ATTITUDE's six, LOCAL_POSITION_NED's six, the first feature's u and v
+_STATE_BOUNDED = itemgetter(*range(_ATT, _ATT + 6), *range(_POS, _POS + 6), _U, _V)
+
+
 def state_values_problem(v: tuple, limits: StateLimits) -> str | None:
     """:func:`state_problem` of the three messages of a :data:`STATE_GROUP` tuple ``v``, in their
-    order (the first problem)."""
+    order (the first problem). One pass in C for the usual state (one visible feature, every value
+    in range); any other is judged message by message."""
+    if v[_COUNT] == 1 and v[_VISIBLE] & 1 and all(map(_le, map(abs, _STATE_BOUNDED(v)), limits.state_maxima)):
+        return None
     return (_bounded_problem(v[_ATT:_ATT + 6], limits.attitude_maxima)           # attitude_problem
             or _bounded_problem(v[_POS:_POS + 6], limits.position_maxima)     # position_problem
             or features_problem(v[_U:_U + MAX_FEATURES], v[_V:_V + MAX_FEATURES], v[_COUNT], v[_VISIBLE], limits))

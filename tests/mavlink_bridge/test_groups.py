@@ -169,7 +169,9 @@ def test_a_bad_state_taken_whole_is_rejected_by_name_as_when_it_comes_in_parts()
     limits = codec.StateLimits()
     tx = _sender()
     for change, reason in (({"phi": math.nan}, "non_finite_state"), ({"x": 2e6}, "state_out_of_range"),
-                           ({"img_u": math.inf}, "non_finite_state"), ({}, None)):
+                           ({"img_u": math.inf}, "non_finite_state"), ({}, None),
+                           ({"r": -101.0}, "state_out_of_range"), ({"vz": math.nan}, "non_finite_state"),
+                           ({"img_v": -2e6}, "state_out_of_range"), ({"psi": 100.0, "vx": -1e3}, None)):
         chunk = _chunk(tx, codec.state_fields({**OUTPUTS, **change}, 0.5))
         v = codec.STATE_GROUP.unpack(chunk, False)
         per_message = [codec.state_problem(m, limits) for m in codec.STATE_GROUP.messages(chunk, False, False)]
