@@ -274,7 +274,7 @@ class PlantNode:
             self.link.reject(sp)
         elif sp.stamp_usec > self.published:
             self.link.reject("future_stamp")
-        elif not self._is_state_stamp(sp.stamp_usec):
+        elif sp.stamp_usec != self.published and not self._is_state_stamp(sp.stamp_usec):
             self.link.reject("unknown_stamp")
         elif self.latest is not None and sp.stamp_usec <= self.latest.stamp_usec:
             self.stale += 1
