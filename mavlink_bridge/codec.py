@@ -322,15 +322,19 @@ def measurement(att, pos, feat) -> Measurement:
     )
 
 
+#: the values of a STATE_GROUP tuple that fill MEASUREMENT_LAYOUT's first 14 entries: position,
+#: velocity, attitude, rates, the first feature's pixel
+_MEASURED = itemgetter(*range(_POS, _POS + 6), *range(_ATT, _ATT + 6), _U, _V)
+
+
 def pack_state(v: tuple, z: np.ndarray) -> float:
     """:func:`measurement` of a :data:`STATE_GROUP` tuple ``v``, written into the packed
     measurement ``z`` (15,) in controller.types.MEASUREMENT_LAYOUT order instead (pixel NaN and
     visible 0.0 when the visible bit is clear): the controller node's fast path, no Measurement
     object. Returns its time, s."""
-    z[0:6] = v[_POS:_POS + 6]
-    z[6:12] = v[_ATT:_ATT + 6]
+    z[:14] = _MEASURED(v)
     if v[_COUNT] >= 1 and (v[_VISIBLE] & 1):
-        z[12], z[13], z[14] = v[_U], v[_V], 1.0
+        z[14] = 1.0
     else:
         z[12], z[13], z[14] = math.nan, math.nan, 0.0
     return v[_T_FEAT] / 1e6
