@@ -5,7 +5,8 @@ version is read from the modelDescription (``Plant.fmi_version``) and the Python
 FMPy loads the FMU and drives its life cycle; the hot path (set the 4 inputs, doStep, read all
 outputs) calls the raw ``fmi2SetReal`` / ``fmi2DoStep`` / ``fmi2GetReal`` / ``fmi2GetBoolean``
 (FMI 3.0: ``fmi3SetFloat64`` / ``fmi3DoStep`` / ``fmi3GetFloat64`` / ``fmi3GetBoolean``) symbols
-of the shared library with preallocated ctypes buffers, which is several times cheaper than
+of the shared library with preallocated ctypes buffers, each call bound once to ctypes objects
+of its C parameter types so that ctypes converts nothing per call: several times cheaper than
 FMPy's convenience wrappers (they build new ctypes arrays on every call).
 
 Every non-OK status raises :class:`FMUError` carrying the messages the FMU logged during the call.
@@ -221,8 +222,6 @@ class Plant:
             self._raw_get_real = fn(a["GetReal"], [c_void_p, vrp, c_size_t, dp])
             self._raw_get_bool = fn(a["GetBoolean"], [c_void_p, vrp, c_size_t, POINTER(c_int)])
             bool_t = c_int
-            if self.interface == "cs":
-                self._raw_do_step = fn(a["DoStep"], [c_void_p, c_double, c_double, c_int])
         else:
             # FMI 3.0 getters/setters take nValues (= nValueReferences: no arrays); fmi3DoStep
             # returns four flags through pointers (preallocated here)
@@ -233,14 +232,9 @@ class Plant:
             self._raw_get_real = lambda comp, vr, n, buf: get3(comp, vr, n, buf, n)
             self._raw_get_bool = lambda comp, vr, n, buf: getb3(comp, vr, n, buf, n)
             bool_t = c_bool
-            if self.interface == "cs":
-                bp = POINTER(c_bool)
-                step3 = fn(a["DoStep"], [c_void_p, c_double, c_double, c_bool, bp, bp, bp, dp])
+            if self.interface == "cs":     # fmi3DoStep's four output flags, preallocated
                 self._step_flags = (c_bool(), c_bool(), c_bool())
                 self._last_time = c_double()
-                p_ev, p_term, p_early = (ctypes.pointer(f) for f in self._step_flags)
-                p_last = ctypes.pointer(self._last_time)
-                self._raw_do_step = lambda comp, t, h, noset: step3(comp, t, h, noset, p_ev, p_term, p_early, p_last)
         if self.interface == "me":
             self._raw_set_time = fn(a["SetTime"], [c_void_p, c_double])
             self._raw_set_x = fn(a["SetContinuousStates"], [c_void_p, dp, c_size_t])
@@ -269,15 +263,15 @@ class Plant:
         self._n_real = len(real_out)
         # the hot path's four calls (set_inputs, do_step, output_vector), bound to their buffers
         self._step_t, self._step_h = c_double(), c_double()
-        n_in = (self._n4,) * (self.fmi_version == 3)       # FMI 3.0: nValues after the array
-        n_out, n_bout = ((self._n_out,), (self._n_bout,)) if self.fmi_version == 3 else ((), ())
+        v3 = self.fmi_version == 3                         # FMI 3.0: nValues after each array
+        n_in, n_out, n_bout = ((self._n4,), (self._n_out,), (self._n_bout,)) if v3 else ((), (), ())
         self._hot_set_inputs = hot(a["SetReal"], comp, self._in_vr, self._n4, self._in_buf, *n_in)
         self._hot_get_real = hot(a["GetReal"], comp, self._out_vr, self._n_out, self._vec_ptr, *n_out)
         self._hot_get_bool = hot(a["GetBoolean"], comp, self._bout_vr, self._n_bout, self._bout_buf, *n_bout)
         if self.interface == "cs":
-            step_args = (comp, self._step_t, self._step_h, c_int(1) if self.fmi_version == 2 else c_bool(True))
-            if self.fmi_version == 3:
-                step_args += (p_ev, p_term, p_early, p_last)
+            step_args = (comp, self._step_t, self._step_h, c_bool(True) if v3 else c_int(1))
+            if v3:
+                step_args += (*(ctypes.pointer(f) for f in self._step_flags), ctypes.pointer(self._last_time))
             self._hot_do_step = hot(a["DoStep"], *step_args)
         self._one_ibuf = (bool_t * 1)()
         self._n1 = c_size_t(1)
