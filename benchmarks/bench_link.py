@@ -17,7 +17,9 @@ and unpacked with ``struct``; median and p99 over ``--pingpong`` round trips).
 ``controller_step_<t>_us``: the controller library's calls per step as the controller process
 measured them (summary.json ``controller_timing.step_us``); ``overhead_<t>_us`` = median round
 trip - that median: what the link costs per step; ``overhead_ratio_<t>`` = overhead / ping-pong
-median.
+median. ``step_<t>_us`` = loop wall time / steps (the mean step, host stalls included);
+``step_in_pingpongs_<t>`` = that / ping-pong median: the step in units of the machine's own
+floor, comparable across hosts whose syscalls cost differently.
 """
 from __future__ import annotations
 
@@ -150,6 +152,9 @@ def main(argv: list[str] | None = None) -> int:
                 overhead = rt["median"] - step["p50"]
                 result[f"overhead_{transport}_us"] = round(overhead, 1)
                 result[f"overhead_ratio_{transport}"] = round(overhead / floor["median"], 1)
+            steps = round(scenario.duration_s / scenario.period_s)
+            result[f"step_{transport}_us"] = round(_loop_time(s) / steps * 1e6, 1)
+            result[f"step_in_pingpongs_{transport}"] = round(_loop_time(s) / steps * 1e6 / floor["median"], 2)
         if direct is not None and transport != "direct":
             result[f"ratio_{transport}"] = round(_loop_time(s) / _loop_time(direct), 2)
             a = np.genfromtxt(Path(direct["dir"]) / "trajectory.csv", delimiter=",", names=True)
