@@ -152,9 +152,9 @@ def main(argv: list[str] | None = None) -> int:
                 overhead = rt["median"] - step["p50"]
                 result[f"overhead_{transport}_us"] = round(overhead, 1)
                 result[f"overhead_ratio_{transport}"] = round(overhead / floor["median"], 1)
-            steps = round(scenario.duration_s / scenario.period_s)
-            result[f"step_{transport}_us"] = round(_loop_time(s) / steps * 1e6, 1)
-            result[f"step_in_pingpongs_{transport}"] = round(_loop_time(s) / steps * 1e6 / floor["median"], 2)
+            step_us = _loop_time(s) / round(scenario.duration_s / scenario.period_s) * 1e6
+            result[f"step_{transport}_us"] = round(step_us, 1)
+            result[f"step_in_pingpongs_{transport}"] = round(step_us / floor["median"], 2)
         if direct is not None and transport != "direct":
             result[f"ratio_{transport}"] = round(_loop_time(s) / _loop_time(direct), 2)
             a = np.genfromtxt(Path(direct["dir"]) / "trajectory.csv", delimiter=",", names=True)

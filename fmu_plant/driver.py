@@ -15,6 +15,7 @@ Every non-OK status raises :class:`FMUError` carrying the messages the FMU logge
 from __future__ import annotations
 
 import ctypes
+import functools
 import math
 import os
 import struct
@@ -212,8 +213,7 @@ class Plant:
             """``name`` bound to ``args``, ctypes objects of the C parameter types built here once
             (no argtypes: ctypes converts nothing per call, half the cost of a typed call;
             the arrays and the c_double time / step are refreshed in place by the caller)."""
-            f = fn(name, None)
-            return lambda: f(*args)
+            return functools.partial(fn(name, None), *args)
 
         a = self._api
         vrp, dp = POINTER(c_uint), POINTER(c_double)

@@ -97,9 +97,9 @@ class StateLimits:
 
     @cached_property
     def state_maxima(self) -> tuple[float, ...]:
-        """attitude_maxima, position_maxima, then pixel_max_px for the first feature's u and v
-        (the order of :data:`_STATE_BOUNDED`)."""
-        return self.attitude_maxima + self.position_maxima + (self.pixel_max_px,) * 2
+        """position_maxima, attitude_maxima, then pixel_max_px for the first feature's u and v
+        (the order of :data:`_MEASURED`: controller.types.MEASUREMENT_LAYOUT's first 14)."""
+        return self.position_maxima + self.attitude_maxima + (self.pixel_max_px,) * 2
 
 
 def _bounded_problem(values: tuple, maxima: tuple) -> str | None:
@@ -164,16 +164,17 @@ _T_ATT, _T_POS, _T_FEAT = STATE_GROUP.at(0, "time_boot_ms"), STATE_GROUP.at(1, "
 _COUNT, _VISIBLE = STATE_GROUP.at(2, "count"), STATE_GROUP.at(2, "visible")
 
 
-#: the values of a STATE_GROUP tuple whose magnitudes :attr:`StateLimits.state_maxima` bound:
-#: ATTITUDE's six, LOCAL_POSITION_NED's six, the first feature's u and v
-_STATE_BOUNDED = itemgetter(*range(_ATT, _ATT + 6), *range(_POS, _POS + 6), _U, _V)
+#: the values of a STATE_GROUP tuple that fill MEASUREMENT_LAYOUT's first 14 entries (position,
+#: velocity, attitude, rates, the first feature's pixel), which :attr:`StateLimits.state_maxima`
+#: bound in the same order
+_MEASURED = itemgetter(*range(_POS, _POS + 6), *range(_ATT, _ATT + 6), _U, _V)
 
 
 def state_values_problem(v: tuple, limits: StateLimits) -> str | None:
     """:func:`state_problem` of the three messages of a :data:`STATE_GROUP` tuple ``v``, in their
     order (the first problem). One pass in C for the usual state (one visible feature, every value
     in range); any other is judged message by message."""
-    if v[_COUNT] == 1 and v[_VISIBLE] & 1 and all(map(_le, map(abs, _STATE_BOUNDED(v)), limits.state_maxima)):
+    if v[_COUNT] == 1 and v[_VISIBLE] & 1 and all(map(_le, map(abs, _MEASURED(v)), limits.state_maxima)):
         return None
     return (_bounded_problem(v[_ATT:_ATT + 6], limits.attitude_maxima)           # attitude_problem
             or _bounded_problem(v[_POS:_POS + 6], limits.position_maxima)     # position_problem
@@ -320,11 +321,6 @@ def measurement(att, pos, feat) -> Measurement:
         rates_body=np.array((att.rollspeed, att.pitchspeed, att.yawspeed)),
         pixel=np.array((feat.u[0], feat.v[0])) if visible else None,
     )
-
-
-#: the values of a STATE_GROUP tuple that fill MEASUREMENT_LAYOUT's first 14 entries: position,
-#: velocity, attitude, rates, the first feature's pixel
-_MEASURED = itemgetter(*range(_POS, _POS + 6), *range(_ATT, _ATT + 6), _U, _V)
 
 
 def pack_state(v: tuple, z: np.ndarray) -> float:

@@ -274,7 +274,7 @@ class PlantNode:
             self.link.reject(sp)
         elif sp.stamp_usec > self.published:
             self.link.reject("future_stamp")
-        elif sp.stamp_usec != self.published and not self._is_state_stamp(sp.stamp_usec):
+        elif not self._is_state_stamp(sp.stamp_usec):
             self.link.reject("unknown_stamp")
         elif self.latest is not None and sp.stamp_usec <= self.latest.stamp_usec:
             self.stale += 1
@@ -291,7 +291,7 @@ class PlantNode:
 
     def _is_state_stamp(self, stamp: int) -> bool:
         """True when ``stamp`` [us] is the stamp of a step (as the setpoint type carries it)."""
-        if self.h <= 0:
+        if self.h <= 0 or stamp == self.published:    # the newest state's stamp is a step's
             return True
         k = round(stamp / (self.h * 1e6))
         expect = codec.stamp_usec(k * self.h)
