@@ -1,10 +1,13 @@
 """Campaign throughput: runs per minute on a Dask LocalCluster with 1 and 2 workers, one session.
 
-    python benchmarks/bench_campaign.py [--runs 8] [--duration 10] [--repeat 1] [--json FILE]
+    python benchmarks/bench_campaign.py [--runs 24] [--duration 10] [--repeat 1] [--json FILE]
 
 Each configuration runs the same ``--runs`` co-simulations (paper scenario, uniformly-low 30 %
 estimate, x0 sampled in [12.5, 13.5] m so that every run goes the full ``--duration`` simulated
-seconds). Reported per configuration:
+seconds). 24 runs (12 per worker with 2) by default: with 8, each worker's 4 runs of ~0.4 s
+left the cluster's start of the steady window, the first run's kernel load and a single host
+stall a large share of a 2-3 s window (1.42-1.82x for the same code minutes apart, 2026-12-17);
+a long campaign's steady rate is what the figure claims. Reported per configuration:
 
 * steady: runs / minute from the moment the cluster is up and the FMU shipped to the last
   result (what a long campaign sees);
@@ -68,7 +71,7 @@ def measure(workers: int, runs: int, duration: float) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--runs", type=int, default=8, help="runs per configuration (default 8)")
+    p.add_argument("--runs", type=int, default=24, help="runs per configuration (default 24)")
     p.add_argument("--duration", type=float, default=10.0, help="simulated seconds per run (default 10)")
     p.add_argument("--repeat", type=int, default=1, help="alternating repeats of (1, 2) workers (default 1)")
     p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
