@@ -10,16 +10,22 @@ Prints one JSON object. ``ratio_<t>`` = wall(t) / wall(direct) of the loop (afte
 and its children during the run (start-up and plots included): on a loaded machine the wall time
 of a lockstep run also holds the waits for a free CPU, the CPU time does not.
 
-The floor, measured first in the same invocation: ``pingpong_udp_us``, the round trip of a raw
-two-process UDP ping-pong in Python (a child process of this script echoing, for each datagram of
-the size of a lockstep state datagram, a reply of the size of the setpoint datagram, both packed
-and unpacked with ``struct``; median and p99 over ``--pingpong`` round trips).
+The floor, measured first in the same invocation: the round trip of a raw two-process UDP
+ping-pong in Python (a child process of this script echoing, for each datagram of the size of a
+lockstep state datagram, a reply of the size of the setpoint datagram, both packed and unpacked
+with ``struct``; median and p99 over ``--pingpong`` round trips), twice: ``pingpong_udp_spin_us``
+with both ends busy-waiting on a non-blocking ``recv`` (the wait the lockstep loop uses: its
+fair floor) and ``pingpong_udp_us`` with both ends blocking in ``recv`` (a wake-up per datagram:
+on a VM several times the spinning one). ``pingpong_udp_spin_after_us``: the spinning one again
+after the runs; a host that changed speed during the runs shows here.
 ``controller_step_<t>_us``: the controller library's calls per step as the controller process
 measured them (summary.json ``controller_timing.step_us``); ``overhead_<t>_us`` = median round
-trip - that median: what the link costs per step; ``overhead_ratio_<t>`` = overhead / ping-pong
-median. ``step_<t>_us`` = loop wall time / steps (the mean step, host stalls included);
-``step_in_pingpongs_<t>`` = that / ping-pong median: the step in units of the machine's own
-floor, comparable across hosts whose syscalls cost differently.
+trip - that median: what the link costs per step; ``overhead_ratio_<t>`` = overhead / spinning
+ping-pong median (``overhead_ratio_blocking_<t>``: / the blocking one, the figure this script
+printed as ``overhead_ratio`` before 2026-12-17 16:10 UTC). ``step_<t>_us`` = loop wall time /
+steps (the mean step, host stalls included); ``step_in_pingpongs_<t>`` = that / spinning
+ping-pong median: the step in units of the machine's own floor, comparable across hosts whose
+syscalls cost differently.
 """
 from __future__ import annotations
 
@@ -62,37 +68,53 @@ def _floats(size: int) -> struct.Struct:
     return struct.Struct(f"<{size // 4}f{size % 4}x")
 
 
-def _echo(port: int, size: int, reply_size: int) -> None:
-    """The ping-pong child: unpack each datagram, answer with a packed reply, until a 1-byte one."""
+def _recv_spinning(sock: socket.socket) -> bytes:
+    """One datagram from a non-blocking socket, retrying until it comes (busy wait)."""
+    while True:
+        try:
+            return sock.recv(2048)
+        except BlockingIOError:
+            pass
+
+
+def _echo(port: int, size: int, reply_size: int, spin: int) -> None:
+    """The ping-pong child: unpack each datagram, answer with a packed reply, until a 1-byte one;
+    ``spin``: busy-wait for each datagram instead of blocking."""
     rx, tx = _floats(size), _floats(reply_size)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.connect(("127.0.0.1", port))
     values = (0.5,) * (reply_size // 4)
     sock.send(b"ready")
-    while len(data := sock.recv(2048)) > 1:
+    sock.setblocking(not spin)
+    recv = (lambda: _recv_spinning(sock)) if spin else (lambda: sock.recv(2048))
+    while len(data := recv()) > 1:
         rx.unpack(data)
         sock.send(tx.pack(*values))
 
 
-def pingpong(n: int) -> dict:
-    """Round trips of the raw two-process UDP ping-pong (module docstring), us."""
+def pingpong(n: int, spin: bool = False) -> dict:
+    """Round trips of the raw two-process UDP ping-pong (module docstring), us; ``spin``: both
+    ends busy-wait for the other's datagram."""
     size, reply_size = _datagram_sizes()
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", 0))
-    child = subprocess.Popen([sys.executable, __file__, "--echo", "%d,%d,%d" % (sock.getsockname()[1], size,
-                                                                               reply_size)])
+    child = subprocess.Popen([sys.executable, __file__, "--echo", "%d,%d,%d,%d" % (
+        sock.getsockname()[1], size, reply_size, int(spin))])
     try:
         sock.settimeout(30.0)
         _, peer = sock.recvfrom(16)
         sock.connect(peer)
+        sock.setblocking(not spin)
+        recv = (lambda: _recv_spinning(sock)) if spin else (lambda: sock.recv(2048))
         tx, rx = _floats(size), _floats(reply_size)
         values = (0.25,) * (size // 4)
         rtt = []
         for _ in range(n + n // 10):                 # the first tenth warms up and is dropped
             t0 = time.perf_counter()
             sock.send(tx.pack(*values))
-            rx.unpack(sock.recv(2048))
+            rx.unpack(recv())
             rtt.append((time.perf_counter() - t0) * 1e6)
+        sock.setblocking(True)
         sock.send(b"x")
         rtt = np.sort(rtt[n // 10:])
     finally:
@@ -119,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeat", type=int, default=1, help="runs per transport; the fastest counts")
     p.add_argument("--out", help="keep the run folders here")
     p.add_argument("--pingpong", type=int, default=20000, help="round trips of the raw UDP floor")
-    p.add_argument("--echo", help=argparse.SUPPRESS)       # PORT,SIZE,REPLY_SIZE: the ping-pong child
+    p.add_argument("--echo", help=argparse.SUPPRESS)       # PORT,SIZE,REPLY_SIZE,SPIN: the ping-pong child
     args = p.parse_args(argv)
     if args.echo:
         _echo(*map(int, args.echo.split(",")))
@@ -128,7 +150,8 @@ def main(argv: list[str] | None = None) -> int:
     root = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench_link_"))
     result: dict = {"scenario": scenario.name, "sim_time_s": scenario.duration_s, "period_s": scenario.period_s,
                     "cpus": os.cpu_count(), "load_avg_1min": os.getloadavg()[0]}
-    floor = result["pingpong_udp_us"] = pingpong(args.pingpong)
+    result["pingpong_udp_us"] = pingpong(args.pingpong)
+    floor = result["pingpong_udp_spin_us"] = pingpong(args.pingpong, spin=True)
     best: dict[str, dict] = {}
     for transport in args.transports.split(","):
         for i in range(args.repeat):
@@ -152,6 +175,8 @@ def main(argv: list[str] | None = None) -> int:
                 overhead = rt["median"] - step["p50"]
                 result[f"overhead_{transport}_us"] = round(overhead, 1)
                 result[f"overhead_ratio_{transport}"] = round(overhead / floor["median"], 1)
+                result[f"overhead_ratio_blocking_{transport}"] = round(
+                    overhead / result["pingpong_udp_us"]["median"], 1)
             step_us = _loop_time(s) / round(scenario.duration_s / scenario.period_s) * 1e6
             result[f"step_{transport}_us"] = round(step_us, 1)
             result[f"step_in_pingpongs_{transport}"] = round(step_us / floor["median"], 2)
@@ -162,6 +187,7 @@ def main(argv: list[str] | None = None) -> int:
             n = min(len(a), len(b))
             result[f"max_abs_diff_vs_direct_{transport}"] = {
                 c: float(np.max(np.abs(a[c][:n] - b[c][:n]))) for c in STATE}
+    result["pingpong_udp_spin_after_us"] = pingpong(args.pingpong, spin=True)
     result["load_avg_1min_after"] = os.getloadavg()[0]
     print(json.dumps(result, indent=2))
     return 0
