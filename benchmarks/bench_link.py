@@ -22,7 +22,7 @@ after the runs; a host that changed speed during the runs shows here.
 measured them (summary.json ``controller_timing.step_us``); ``overhead_<t>_us`` = median round
 trip - that median: what the link costs per step; ``overhead_ratio_<t>`` = overhead / spinning
 ping-pong median (``overhead_ratio_blocking_<t>``: / the blocking one, the figure this script
-printed as ``overhead_ratio`` before 2026-12-17 16:10 UTC). ``step_<t>_us`` = loop wall time /
+printed as ``overhead_ratio`` before 2026-12-17 15:50 UTC). ``step_<t>_us`` = loop wall time /
 steps (the mean step, host stalls included); ``step_in_pingpongs_<t>`` = that / spinning
 ping-pong median: the step in units of the machine's own floor, comparable across hosts whose
 syscalls cost differently.
