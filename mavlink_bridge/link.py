@@ -47,7 +47,8 @@ the last one. ``tlog_block_s = 0`` writes every chunk's records at once (a crash
 logged; ``helivs hil`` does this, a rehearsal of a real flight). A datagram taken whole (:meth:`Link.expect_group`)
 is stamped when it is read and goes into the block with the next record or flush, so the tlog
 costs the control loop's critical path nothing; records sent are appended after their datagram
-is out; the tlog stays in order of time.
+is out, except with ``tlog_block_s = 0``, where they are written before it goes (what went out
+is on file even when the process is killed between the two); the tlog stays in order of time.
 """
 from __future__ import annotations
 
@@ -277,8 +278,7 @@ class Link:
             self.mav.send(m)
         frames, self._out.frames = self._out.frames, []
         self.frames_sent += len(frames)
-        self.transport.send(b"".join(frames))
-        self._log(frames)
+        self._send(b"".join(frames), lambda: frames)
 
     def send_wire(self, *parts) -> None:
         """Pack ``parts``, each a (:class:`mavlink_bridge.wire.MessageWire`, values) pair (values
@@ -286,9 +286,7 @@ class Link:
         mavlink = self.mav
         frames = [w.pack(mavlink, values) for w, values in parts]
         self.frames_sent += len(frames)
-        self.transport.send(b"".join(frames))
-        if self._tlog is not None:
-            self._log(frames)
+        self._send(b"".join(frames), lambda: frames)
 
     def send_group(self, group: wire.FrameGroup, parts) -> None:
         """:meth:`send_wire` of ``parts``, which are ``group``'s messages in its order, packed
@@ -298,9 +296,21 @@ class Link:
             self.send_wire(*parts)
             return
         self.frames_sent += len(parts)
-        self.transport.send(chunk)
-        if self._tlog is not None:
-            self._log(group.frames(chunk, self._key is not None))
+        self._send(chunk, lambda: group.frames(chunk, self._key is not None))
+
+    def _send(self, chunk: bytes, frames) -> None:
+        """Send ``chunk`` and log its frames (``frames()``, called only with a tlog): first when
+        every chunk is written at once (``tlog_block_s = 0``: a chunk that went out is on file,
+        also when the process is killed right after the send), after the send otherwise (the
+        records only join the block in memory, and the critical path does not wait for them)."""
+        if self._tlog is None:
+            self.transport.send(chunk)
+        elif self.cfg.tlog_block_s <= 0:
+            self._log(frames())
+            self.transport.send(chunk)
+        else:
+            self.transport.send(chunk)
+            self._log(frames())
 
     def poll(self, timeout: float) -> list:
         """Wait up to ``timeout`` s for one chunk; return its accepted messages (maybe none)."""

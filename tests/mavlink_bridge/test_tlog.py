@@ -1,9 +1,11 @@
 """The tlog written in blocks: a process killed with SIGKILL loses at most one block (less than
 TLOG_BLOCK_BYTES, records from within tlog_block_s before its last one), none with
-tlog_block_s = 0; what is written reads back whole."""
+tlog_block_s = 0, where a chunk's records are on file before it is sent; what is written reads
+back whole."""
 from __future__ import annotations
 
 import os
+import queue
 import signal
 import subprocess
 import sys
@@ -11,11 +13,15 @@ from pathlib import Path
 
 import pytest
 
-from mavlink_bridge import dialect
-from mavlink_bridge.link import TLOG_BLOCK_BYTES
+from mavlink_bridge import codec, dialect
+from mavlink_bridge.link import TLOG_BLOCK_BYTES, Link, LinkConfig
+from mavlink_bridge.transport import MemoryTransport
 
 ROOT = Path(__file__).resolve().parents[2]
 STEPS = 3000
+#: plant outputs of one state (docs/fmu_variables.md)
+OUT = dict(x=1.0, y=2.0, z=-3.0, vx=0.1, vy=0.2, vz=0.3, phi=0.01, theta=0.02, psi=0.3,
+           p=0.01, q=0.02, r=0.03, img_u=300.0, img_v=200.0, visible=1.0)
 #: a child that logs STEPS state chunks (one every ~0.3 ms), says when it is done, then hangs
 CHILD = f"""
 import sys, time
@@ -66,3 +72,28 @@ def test_sigkill_loses_at_most_one_block(tmp_path, block_s):
         # the last record written is at most block_s older than the last one logged
         last_written = msgs[-1]._timestamp if msgs else 0.0
         assert done_at - last_written <= block_s + 0.05, (done_at, last_written)
+
+
+class _WatchedTransport(MemoryTransport):
+    """The real memory transport, noting what the tlog file holds at each chunk it is handed."""
+
+    def __init__(self, tlog: Path, *queues):
+        super().__init__(*queues)
+        self.tlog, self.on_file_at_send = tlog, []
+
+    def send(self, data: bytes) -> None:
+        msgs = dialect.read_tlog(self.tlog) if self.tlog.exists() else []
+        self.on_file_at_send.append([m.time_usec for m in msgs if m.get_type() == "IMAGE_FEATURES"])
+        super().send(data)
+
+
+def test_with_every_chunk_written_at_once_a_chunk_is_on_file_before_it_goes(tmp_path):
+    """tlog_block_s = 0 (helivs hil): a process killed right after a send still has that chunk's
+    records on file, because they are written first; every send path (send_wire, send_group)."""
+    tlog = tmp_path / "link.tlog"
+    tx = _WatchedTransport(tlog, queue.SimpleQueue(), queue.SimpleQueue())
+    with Link(tx, LinkConfig(1, 1, tlog=str(tlog), tlog_block_s=0.0)) as link:
+        for k in range(5):
+            parts = codec.state_fields(OUT, k * 0.002)
+            link.send_group(codec.STATE_GROUP, parts) if k % 2 else link.send_wire(*parts)
+    assert tx.on_file_at_send == [[j * 2000 for j in range(k + 1)] for k in range(5)]
