@@ -85,8 +85,13 @@ def test_the_tests_that_need_no_source_tree_pass_on_the_wheel(installed):
     i = installed
     tests = i["cwd"] / "tests"
     shutil.copytree(REPO / "tests", tests, ignore=shutil.ignore_patterns("__pycache__"))
+    # every controller module imported and computing from the wheel (the closed-loop controller
+    # tests run on the very same files in the main suite: here the question is whether the
+    # installed package is complete), runs with the FMU built from the packaged C sources
     r = subprocess.run([i["py"], "-m", "pytest", "-q", "-p", "no:cacheprovider",
-                        "tests/controller", "tests/run_core/test_direct.py", "tests/run_core/test_results.py",
+                        "tests/controller/test_api.py", "tests/controller/test_backstepping.py",
+                        "tests/controller/test_camera.py", "tests/controller/test_multipoint.py",
+                        "tests/run_core/test_direct.py", "tests/run_core/test_results.py",
                         "tests/fmu_plant/test_physics.py", "tests/campaign/test_spec.py",
                         ],
                        capture_output=True, text=True, env=i["env"], cwd=i["cwd"], timeout=1200)
