@@ -68,13 +68,20 @@ def _floats(size: int) -> struct.Struct:
     return struct.Struct(f"<{size // 4}f{size % 4}x")
 
 
-def _recv_spinning(sock: socket.socket) -> bytes:
-    """One datagram from a non-blocking socket, retrying until it comes (busy wait)."""
-    while True:
-        try:
-            return sock.recv(2048)
-        except BlockingIOError:
-            pass
+def _receiver(sock: socket.socket, spin: bool):
+    """``recv()`` of one datagram of ``sock``: blocking, or (``spin``) retrying a non-blocking
+    ``recv`` until it comes (busy wait); sets the socket's blocking mode accordingly."""
+    sock.setblocking(not spin)
+    if not spin:
+        return lambda: sock.recv(2048)
+
+    def recv_spinning() -> bytes:
+        while True:
+            try:
+                return sock.recv(2048)
+            except BlockingIOError:
+                pass
+    return recv_spinning
 
 
 def _echo(port: int, size: int, reply_size: int, spin: int) -> None:
@@ -85,8 +92,7 @@ def _echo(port: int, size: int, reply_size: int, spin: int) -> None:
     sock.connect(("127.0.0.1", port))
     values = (0.5,) * (reply_size // 4)
     sock.send(b"ready")
-    sock.setblocking(not spin)
-    recv = (lambda: _recv_spinning(sock)) if spin else (lambda: sock.recv(2048))
+    recv = _receiver(sock, bool(spin))
     while len(data := recv()) > 1:
         rx.unpack(data)
         sock.send(tx.pack(*values))
@@ -104,8 +110,7 @@ def pingpong(n: int, spin: bool = False) -> dict:
         sock.settimeout(30.0)
         _, peer = sock.recvfrom(16)
         sock.connect(peer)
-        sock.setblocking(not spin)
-        recv = (lambda: _recv_spinning(sock)) if spin else (lambda: sock.recv(2048))
+        recv = _receiver(sock, spin)
         tx, rx = _floats(size), _floats(reply_size)
         values = (0.25,) * (size // 4)
         rtt = []

@@ -30,8 +30,7 @@ from mavlink_bridge.link import Link, LinkConfig
 from mavlink_bridge.transport import MemoryTransport
 a, _ = MemoryTransport.pair()
 link = Link(a, LinkConfig(1, 1, tlog=sys.argv[1], tlog_block_s=float(sys.argv[2])))
-out = dict(x=1.0, y=2.0, z=-3.0, vx=0.1, vy=0.2, vz=0.3, phi=0.01, theta=0.02, psi=0.3,
-           p=0.01, q=0.02, r=0.03, img_u=300.0, img_v=200.0, visible=1.0)
+out = {OUT!r}
 for k in range({STEPS}):
     link.send_wire(*codec.state_fields(out, k * 0.002))
     time.sleep(0.0003)
