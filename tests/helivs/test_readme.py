@@ -7,7 +7,7 @@ README = Path(__file__).resolve().parents[2] / "README.md"
 
 def test_readme_shows_the_ci_test_command():
     ci = (README.parent / ".ci" / "run").read_text()
-    command = ".venv/bin/python -m pytest -q"
+    command = ".venv/bin/python -m pytest -q -n 2 --dist loadfile\n"
     assert command in README.read_text() and command in ci
 
 

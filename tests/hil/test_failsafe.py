@@ -242,11 +242,16 @@ def test_corrupted_bytes_are_rejected_by_crc_counted_and_never_applied(tmp_path,
 
 def test_the_blend_is_what_makes_the_resume_jump_free_from_a_tilted_state(tmp_path):
     # the paper's far start: at t = 1 s the vehicle is tilted and moving; the failsafe levels it,
-    # and on recovery the controller's command differs from the hover-hold's
+    # and on recovery the controller's command differs from the hover-hold's. K = 1, not 2: here
+    # the timing is the point. The verdict compares the handover with the nominal flight, and on
+    # a busy machine at K = 2 late setpoints delay the recovery (5 fresh in a row) by up to 50
+    # periods, while the controller integrates commands nobody applies: its blend got steeper,
+    # 2.4-7.6x the nominal under three CPU hogs (bound 10, crossed once in a parallel suite run);
+    # at K = 1 under the same hogs it recovered within 3 periods of the idle run, 1.3-2.7x
     sc = load_scenario("paper", duration_s=3.0)
     res = {}
     for name, blend, gap in (("blend", 0.2, "timeout"), ("raw", 0.0, None)):
-        cfg = config.HilConfig(speed=2.0, delay_margin_s=None, impair=ImpairSpec.parse("outage@1:0.5"),
+        cfg = config.HilConfig(speed=1.0, delay_margin_s=None, impair=ImpairSpec.parse("outage@1:0.5"),
                             resume_blend_s=blend, max_gap_s=gap)
         r = rehearse(sc, tmp_path / name, cfg)
         ep = fault_episode(r, 0.9)
