@@ -29,6 +29,8 @@ from mavlink_bridge import dialect
 from run_core.results import COLUMNS
 from run_core.scenario import load_scenario
 
+pytestmark = pytest.mark.realtime     # runs the plant in real time: alone under pytest-xdist (tests/conftest.py)
+
 H = 0.002           # control period of scenarios/hil.toml, s
 TIMEOUT = 0.1       # setpoint timeout (the default), s
 

@@ -3,8 +3,12 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from hil import config, rehearsal
 from run_core.scenario import load_scenario
+
+pytestmark = pytest.mark.realtime     # runs the plant in real time: alone under pytest-xdist (tests/conftest.py)
 
 
 def test_rehearsal_on_the_fmi3_fmu(tmp_path, fmu3: str) -> None:

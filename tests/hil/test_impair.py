@@ -23,6 +23,8 @@ from hil.impair import (
 from mavlink_bridge.link import Link, LinkConfig
 from mavlink_bridge.transport import MemoryTransport
 
+pytestmark = pytest.mark.realtime     # runs the plant in real time: alone under pytest-xdist (tests/conftest.py)
+
 mav = codec.mav
 
 

@@ -30,6 +30,8 @@ from hil.impair import ImpairSpec
 from mavlink_bridge import dialect
 from run_core.scenario import load_scenario
 
+pytestmark = pytest.mark.realtime     # runs the plant in real time: alone under pytest-xdist (tests/conftest.py)
+
 
 @pytest.fixture(scope="module")
 def scenario():

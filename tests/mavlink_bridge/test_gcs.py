@@ -28,6 +28,8 @@ from run_core.scenario import load_scenario
 
 from .attacker import frames, setpoint
 
+pytestmark = pytest.mark.realtime     # runs the plant in real time: alone under pytest-xdist (tests/conftest.py)
+
 #: the FMU parameters the vehicle serves over the PARAM protocol (all of the variable table's)
 N_PARAMS = len(PARAMETER_DEFAULTS)
 

@@ -7,6 +7,7 @@ import os
 import signal
 
 import numpy as np
+import pytest
 
 from helivs import cli
 from mavlink_bridge.cosim import ControllerProcess, run_cosim
@@ -14,6 +15,8 @@ from mavlink_bridge.link import Link, LinkConfig
 from mavlink_bridge.plant_node import PlantNode, PlantNodeConfig
 from mavlink_bridge.transport import UdpTransport
 from run_core.scenario import load_scenario
+
+pytestmark = pytest.mark.realtime     # runs the plant in real time: alone under pytest-xdist (tests/conftest.py)
 
 
 def test_realtime_keeps_pace_and_follows_the_lockstep_run(tmp_path):

@@ -45,6 +45,8 @@ from run_core.stats import Samples
 from tests.mavlink_bridge import attacker
 from tests.mavlink_bridge.attacker import frames, raw_socket, send_forged, setpoint
 
+pytestmark = pytest.mark.realtime     # runs the plant in real time: alone under pytest-xdist (tests/conftest.py)
+
 mav = codec.mav
 ROOT = Path(__file__).resolve().parents[2]
 HOVER = "mavlink_bridge.onboard:hover_controller"

@@ -30,6 +30,8 @@ from run_core.results import read_trajectory
 from run_core.scenario import load_scenario
 from sitl import runner
 
+pytestmark = pytest.mark.realtime     # runs the plant in real time: alone under pytest-xdist (tests/conftest.py)
+
 #: wall-clock limit of one flight: boot, pre-arm (~50 s of vehicle time), climb (~40 s), 60 s
 #: engaged, at the slowest speed-up the tests use; generous for a loaded 2-core machine
 WALL_LIMIT_S = 900

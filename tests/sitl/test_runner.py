@@ -143,7 +143,11 @@ def test_param_file_has_heli_defaults_and_thrust_as_collective(tmp_path):
 def test_setup_sequence_against_a_fake_sitl(fake_binary, tmp_path, monkeypatch, capsys, mode, expect):
     monkeypatch.setenv("FAKE_AP_MODE", mode)
     out = tmp_path / "run"
-    status = cli.main(["sitl", "ardupilot", "--binary", str(fake_binary), "--out", str(out), "--ready-timeout", "3",
+    # the fake's clock runs as fast as the physics answers (~8x the wall clock here), the runner's
+    # answers to it in wall time: 10 s of vehicle time leave a busy machine ~1 s of wall clock
+    # to send the interlock command (3 s, ~0.25 s, was missed once with the suite in two workers
+    # beside two CPU hogs); never_ready waits all of it, ~1.3 s
+    status = cli.main(["sitl", "ardupilot", "--binary", str(fake_binary), "--out", str(out), "--ready-timeout", "10",
                           "--camera-rate", "20"])
     err = capsys.readouterr().err
     assert status == 2, err
