@@ -30,13 +30,20 @@ import fmu_plant  # noqa: E402
 _LOCKS_ENV = "HELIVS_TEST_LOCKS"
 if "PYTEST_XDIST_WORKER" not in os.environ:
     os.environ[_LOCKS_ENV] = tempfile.mkdtemp(prefix="helivs-test-locks-")
+#: the worker process that locks: the processes a test starts inherit the environment, and a
+#: pytest among them (test_wheel's) must not lock, or it would wait for its own worker's lock
+_OWNER_ENV = "HELIVS_TEST_LOCK_PID"
+if "PYTEST_XDIST_WORKER" in os.environ and _OWNER_ENV not in os.environ:
+    os.environ[_OWNER_ENV] = str(os.getpid())
+_LOCKING = os.environ.get(_OWNER_ENV) == str(os.getpid())
 _lock_files: dict[str, int] = {}
 
 
 def _lock(name: str, mode: int) -> None:
     """flock this worker's descriptor of lock file ``name`` (one per process, so a new mode
-    replaces the old one and a worker never waits for itself); nothing without pytest-xdist."""
-    if "PYTEST_XDIST_WORKER" not in os.environ:
+    replaces the old one and a worker never waits for itself); nothing without pytest-xdist,
+    nothing in a process a test started."""
+    if not _LOCKING:
         return
     fd = _lock_files.get(name)
     if fd is None:
