@@ -28,12 +28,13 @@ import fmu_plant  # noqa: E402
 #: the two lock files of one run, shared by its workers (made by the controlling process, which
 #: starts the workers after loading this file; removed by it at the end)
 _LOCKS_ENV = "HELIVS_TEST_LOCKS"
-if "PYTEST_XDIST_WORKER" not in os.environ:
+_CONTROLLER = "PYTEST_XDIST_WORKER" not in os.environ     # this process is no xdist worker
+if _CONTROLLER:
     os.environ[_LOCKS_ENV] = tempfile.mkdtemp(prefix="helivs-test-locks-")
 #: the worker process that locks: the processes a test starts inherit the environment, and a
 #: pytest among them (test_wheel's) must not lock, or it would wait for its own worker's lock
 _OWNER_ENV = "HELIVS_TEST_LOCK_PID"
-if "PYTEST_XDIST_WORKER" in os.environ and _OWNER_ENV not in os.environ:
+if not _CONTROLLER and _OWNER_ENV not in os.environ:
     os.environ[_OWNER_ENV] = str(os.getpid())
 _LOCKING = os.environ.get(_OWNER_ENV) == str(os.getpid())
 _lock_files: dict[str, int] = {}
@@ -47,10 +48,7 @@ def _lock(name: str, mode: int) -> None:
         return
     fd = _lock_files.get(name)
     if fd is None:
-        folder = os.environ.get(_LOCKS_ENV) or os.path.join(
-            tempfile.gettempdir(), "helivs-test-locks-" + os.environ.get("PYTEST_XDIST_TESTRUNUID", "run"))
-        os.makedirs(folder, exist_ok=True)
-        fd = _lock_files[name] = os.open(os.path.join(folder, name), os.O_RDWR | os.O_CREAT, 0o600)
+        fd = _lock_files[name] = os.open(os.path.join(os.environ[_LOCKS_ENV], name), os.O_RDWR | os.O_CREAT, 0o600)
     fcntl.flock(fd, mode)
 
 
@@ -72,10 +70,8 @@ def _realtime_alone(request):
 
 
 def pytest_unconfigure(config) -> None:
-    if "PYTEST_XDIST_WORKER" not in os.environ:
-        folder = os.environ.pop(_LOCKS_ENV, None)
-        if folder:
-            shutil.rmtree(folder, ignore_errors=True)
+    if _CONTROLLER:
+        shutil.rmtree(os.environ.pop(_LOCKS_ENV), ignore_errors=True)
 
 
 @pytest.fixture(scope="session", autouse=True)

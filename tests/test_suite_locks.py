@@ -11,17 +11,25 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-#: a process that imports the conftest as a worker would and asks for the shared lock
-PROBE = "import fcntl, tests.conftest as c; c._lock('turnstile', fcntl.LOCK_SH); c._lock('run', fcntl.LOCK_SH); print('got it')"
+#: a process that imports the conftest as a worker would, says so, then asks for the shared lock
+PROBE = ("import fcntl, tests.conftest as c; print('waiting', flush=True); "
+         "c._lock('turnstile', fcntl.LOCK_SH); c._lock('run', fcntl.LOCK_SH); print('got it')")
 
 
-def _probe(env: dict, timeout: float) -> str | None:
-    """The probe's output, or None when it was still waiting after ``timeout`` s."""
+def _probe(env: dict, timeout: float) -> bool:
+    """True when the probe got the lock within ``timeout`` s of asking for it (the import,
+    however slow the machine, is not counted)."""
+    p = subprocess.Popen([sys.executable, "-c", PROBE], cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True)
     try:
-        return subprocess.run([sys.executable, "-c", PROBE], cwd=ROOT, env=env, capture_output=True, text=True,
-                              timeout=timeout, check=True).stdout
+        assert p.stdout.readline() == "waiting\n"
+        p.wait(timeout)
+        return p.stdout.read() == "got it\n"
     except subprocess.TimeoutExpired:
-        return None
+        return False
+    finally:
+        p.kill()
+        p.wait()
+        p.stdout.close()
 
 
 @pytest.fixture()
@@ -37,9 +45,9 @@ def held(tmp_path):
 
 
 def test_a_worker_waits_for_a_real_time_module(held):
-    assert _probe(held, timeout=3.0) is None
+    assert not _probe(held, timeout=3.0)
 
 
 def test_a_process_a_test_started_never_waits(held):
     # it inherits its worker's environment, and the worker is the one holding the lock
-    assert _probe({**held, "HELIVS_TEST_LOCK_PID": str(os.getpid())}, timeout=60.0) == "got it\n"
+    assert _probe({**held, "HELIVS_TEST_LOCK_PID": str(os.getpid())}, timeout=60.0)
