@@ -1,6 +1,8 @@
 """The control loop's MAVLink work per step, hot, through the project's Link objects on a memory
-transport (no syscalls): the whole-datagram fast path (``wire.FrameGroup``: ``Link.send_group``,
-``Link.expect_group``) against pymavlink's generic path on the same messages, in the same run.
+transport (no syscalls): the compiled readers and writers (``mavlink_bridge.loopjit``, unsigned
+links), the whole-datagram ``struct`` path (``wire.FrameGroup``: ``Link.send_group``,
+``Link.expect_group``; ``fast`` below) and pymavlink's generic path on the same messages, in the
+same run.
 
     python benchmarks/bench_wire.py [--n 20000] [--signed]
 
@@ -15,9 +17,12 @@ Per step and per side, what each end of a lockstep run does with the two datagra
   per message + ``codec.measurement``.
 - ``reply_send`` / ``reply_read``: the same for the controller's setpoint + diagnostics and the
   plant node's ``codec.reply_values`` / ``codec.decode_setpoint``.
+- ``compiled`` (unsigned only): ``StateWriter.pack`` + ``Link.send_chunk``; a link reading
+  through ``StateReader.read`` + copying z out; ``ReplyWriter.pack`` + ``Link.send_chunk``; the
+  reply is read the ``fast`` way (no compiled reader of it).
 
 Prints one JSON object: medians over ``--repeat`` blocks of ``--n`` calls, us per call, and
-``ratio_<what>`` = generic / fast. Cold-cache costs in the alternating loop are 2-4x these (README).
+``ratio_<what>`` = generic / fast, ``ratio_compiled_<what>`` = fast / compiled. Cold-cache costs in the alternating loop are 2-4x these (README).
 """
 from __future__ import annotations
 
@@ -34,7 +39,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from controller.types import Command  # noqa: E402
-from mavlink_bridge import codec  # noqa: E402
+import fmu_plant  # noqa: E402
+from mavlink_bridge import codec, loopjit  # noqa: E402
 from mavlink_bridge.link import Link, LinkConfig  # noqa: E402
 from mavlink_bridge.transport import MemoryTransport  # noqa: E402
 
@@ -135,6 +141,30 @@ def measure(n: int, repeat: int, signed: bool) -> dict:
     res["state_read_generic"] = read(lambda: _link(CONTROLLER, key, VEHICLE), judge_state_generic, state_chunks())
     res["reply_read_fast"] = read(lambda: _link(VEHICLE, key, CONTROLLER, group), judge_reply_fast, reply_chunks())
     res["reply_read_generic"] = read(lambda: _link(VEHICLE, key, CONTROLLER), judge_reply_generic, reply_chunks())
+    if not signed:
+        names = fmu_plant.OUTPUT_NAMES
+        y = np.array([OUTPUTS.get(n, 0.0) for n in names])
+        sw, rw = loopjit.StateWriter(names), loopjit.ReplyWriter(VEHICLE)
+        sr = loopjit.StateReader(state_limits, VEHICLE)
+        for fast in (sw, rw, sr):
+            fast.warm_up()
+        res["state_send_compiled"] = _time(lambda i: plant.send_chunk(
+            codec.STATE_GROUP, sw.pack(plant.mav, y, i * 0.002)), n, repeat)
+        drop(plant_rx)
+        res["reply_send_compiled"] = _time(lambda i: ctrl.send_chunk(
+            group, rw.pack(ctrl.mav, 2000 * i, cmd.u, cmd.tau, (1.0, 2.0, 3.0, 4.0))), n, repeat)
+        drop(ctrl_rx)
+
+        def compiled_link():
+            link, other = _link(CONTROLLER, key, VEHICLE)
+            link.expect_group(codec.STATE_GROUP, VEHICLE, read=sr.read)
+            return link, other
+
+        def judge_state_compiled(items):
+            z[:] = items[0][0][:15]
+
+        res["state_read_compiled"] = read(compiled_link, judge_state_compiled, state_chunks())
+        res["reply_read_compiled"] = res["reply_read_fast"]
     out = {k: round(v, 2) for k, v in res.items()}
     for what in ("state_send", "state_read", "reply_send", "reply_read"):
         out[f"ratio_{what}"] = round(res[f"{what}_generic"] / res[f"{what}_fast"], 2)
@@ -142,6 +172,11 @@ def measure(n: int, repeat: int, signed: bool) -> dict:
     generic = sum(res[f"{w}_generic"] for w in ("state_send", "state_read", "reply_send", "reply_read"))
     out |= {"step_fast_us": round(fast, 2), "step_generic_us": round(generic, 2),
             "ratio_step": round(generic / fast, 2)}
+    if not signed:
+        for what in ("state_send", "state_read", "reply_send"):
+            out[f"ratio_compiled_{what}"] = round(res[f"{what}_fast"] / res[f"{what}_compiled"], 2)
+        compiled = sum(res[f"{w}_compiled"] for w in ("state_send", "state_read", "reply_send", "reply_read"))
+        out |= {"step_compiled_us": round(compiled, 2), "ratio_compiled_step": round(fast / compiled, 2)}
     return out
 
 

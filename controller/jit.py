@@ -16,6 +16,10 @@ afresh. ``NUMBA_CACHE_DIR``, when set, is used instead, as numba documents.
 
 ``NUMBA_DISABLE_JIT=1`` runs the very same functions interpreted, for debugging with pdb or
 print; tests/controller/test_jit.py keeps both modes' closed-loop trajectories equal.
+
+The bridge's compiled codec (mavlink_bridge/loopjit.py) uses the same ``njit``; its functions
+are all in that one file and call nothing outside it, so numba's own check of that file keeps
+its cache fresh.
 """
 from __future__ import annotations
 

@@ -63,7 +63,7 @@ from pathlib import Path
 import numpy as np
 
 from controller.types import MEASUREMENT_LAYOUT, Measurement
-from mavlink_bridge import codec
+from mavlink_bridge import codec, loopjit
 from run_core.jsonio import write_json
 from run_core.stats import BoundedLog, Samples
 
@@ -142,7 +142,22 @@ class ControllerNode:
         self.camera = (cfg.target[0], mav.MAV_COMP_ID_CAMERA)
         self._group_us = round(cfg.state_window_s * 1e6)
         link.expect_peer(cfg.target, self.camera)
-        link.expect_group(codec.STATE_GROUP, cfg.target)
+        unsigned = link.cfg.signing_key is None
+        self._trace = getattr(controller, "trace", None)    # the cheap per-step diagnostics, if offered
+        #: the controller's packed-measurement step, if offered (else step(t, Measurement))
+        self._step_packed = getattr(controller, "step_packed", None)
+        #: a several-point controller's step (all points of IMAGE_FEATURES), if it is one
+        self._step_points = getattr(controller, "step_points", None)
+        #: the compiled state reader and reply writer (mavlink_bridge.loopjit; unsigned links,
+        #: one feature point; the writer in torque mode with the controller's trace())
+        self._reader = loopjit.StateReader(cfg.state_limits, cfg.target) if (
+            unsigned and self._step_points is None) else None
+        self._writer = loopjit.ReplyWriter(cfg.target) if (
+            unsigned and cfg.mode == "torque" and cfg.diagnostics and self._trace is not None) else None
+        for fast in (self._reader, self._writer):
+            if fast is not None:
+                fast.warm_up()
+        link.expect_group(codec.STATE_GROUP, cfg.target, read=None if self._reader is None else self._reader.read)
         if hasattr(link.transport, "spin_s"):
             link.transport.spin_s = cfg.spin_s
         self.fresh: dict[str, object] = {}
@@ -151,12 +166,7 @@ class ControllerNode:
         self.ready: tuple | None = None      # the newest complete state (STATE_GROUP values), stepped on after the batch
         self.states_skipped = 0              # complete states superseded before they were stepped on
         self.last_stamp = -1
-        self.last_reply: tuple = ()         # the (MessageWire, values) parts answering last_stamp
-        self._trace = getattr(controller, "trace", None)    # the cheap per-step diagnostics, if offered
-        #: the controller's packed-measurement step, if offered (else step(t, Measurement))
-        self._step_packed = getattr(controller, "step_packed", None)
-        #: a several-point controller's step (all points of IMAGE_FEATURES), if it is one
-        self._step_points = getattr(controller, "step_points", None)
+        self.last_reply: tuple = ()         # (Command, diagnostics) answering last_stamp
         self._z = np.empty(len(MEASUREMENT_LAYOUT))         # the state being stepped on, packed
         self.steps = 0
         self.pending_intervals: dict[int, int] = {}      # message id -> requests sent
@@ -251,16 +261,23 @@ class ControllerNode:
                 log.warning("SET_MESSAGE_INTERVAL answered with MAV_RESULT %d", m.result)
         return None
 
-    def _take_state(self, v: tuple, chunk: bytes) -> None:
-        """A whole state datagram (``v``: its STATE_GROUP values): ready at once when its three
-        messages pass their checks, belong to one state and nothing is half-collected; else its
-        messages go through :meth:`_handle` one by one, which then decides as for any other."""
-        t_att, t_pos, t_feat = codec.state_values_times(v)
+    def _take_state(self, v, chunk: bytes) -> None:
+        """A whole state datagram (``v``: its STATE_GROUP values, or the compiled reader's (18,)
+        array of z and the three stamps): ready at once when its three messages pass their
+        checks, belong to one state and nothing is half-collected; else its messages go through
+        :meth:`_handle` one by one, which then decides as for any other."""
         g = self._group_us
-        if (not self.fresh and abs(t_pos - t_att) < g and abs(t_feat - t_att) < g
-                and codec.state_values_problem(v, self.cfg.state_limits) is None):
-            self._ready(v)
-            return
+        if v.__class__ is np.ndarray:             # the compiled reader's (z, stamps): judged already
+            t_att, t_pos, t_feat = v[15], v[16], v[17]
+            if not self.fresh and abs(t_pos - t_att) < g and abs(t_feat - t_att) < g:
+                self._ready(v)
+                return
+        else:
+            t_att, t_pos, t_feat = codec.state_values_times(v)
+            if (not self.fresh and abs(t_pos - t_att) < g and abs(t_feat - t_att) < g
+                    and codec.state_values_problem(v, self.cfg.state_limits) is None):
+                self._ready(v)
+                return
         signed = self.link.cfg.signing_key is not None
         for m in codec.STATE_GROUP.messages(chunk, signed, signed):
             self._handle(m)
@@ -273,10 +290,11 @@ class ControllerNode:
 
     def _step(self) -> int | None:
         v, self.ready = self.ready, None
-        stamp = codec.state_values_times(v)[2]
+        fast = v.__class__ is np.ndarray          # the compiled reader's (z, stamps)
+        stamp = int(v[17]) if fast else codec.state_values_times(v)[2]
         if stamp <= self.last_stamp:
             if stamp == self.last_stamp and self.last_reply:
-                self.link.send_wire(*self.last_reply)
+                self.link.send_wire(*self._reply_parts(*self.last_reply, stamp))
             elif stamp < self.last_stamp:
                 self.link.reject("stale_state")
             return None
@@ -292,7 +310,11 @@ class ControllerNode:
         self._stepped_wall = now
         t0, c0 = time.perf_counter(), time.thread_time()
         z = self._z
-        t = codec.pack_state(v, z)
+        if fast:
+            z[:] = v[:15]
+            t = stamp / 1e6
+        else:
+            t = codec.pack_state(v, z)
         self._watch(t, bool(z[14] > 0.5))
         if self.cfg.max_gap_s is not None and self.last_stamp >= 0:
             gap = (stamp - self.last_stamp) / 1e6
@@ -316,20 +338,33 @@ class ControllerNode:
         if not all(map(math.isfinite, (cmd.u, *cmd.tau, *cmd.rates_sp))):
             return self._exit(EXIT_BAD_COMMAND, f"controller produced a non-finite command at t = "
                                                 f"{t:.3f} s; nothing sent")
-        reply = (codec.setpoint_fields(cmd, stamp, self.cfg.mode, self.cfg.limits, self.cfg.target),)
-        if diag is not None:
-            reply += (codec.diagnostics_fields(diag, stamp),)
-            self.link.send_group(codec.REPLY_GROUPS[self.cfg.mode], reply)   # one chunk: the setpoint, then its diagnostics
+        chunk = None
+        if self._writer is not None and diag.__class__ is tuple:
+            chunk = self._writer.pack(self.link.mav, stamp, cmd.u, cmd.tau, diag)
+        if chunk is not None:
+            self.link.send_chunk(self._writer.group, chunk)       # the bytes send_group would send
         else:
-            self.link.send_wire(*reply)
+            reply = self._reply_parts(cmd, diag, stamp)
+            if diag is not None:
+                self.link.send_group(codec.REPLY_GROUPS[self.cfg.mode], reply)   # one chunk: the setpoint, then its diagnostics
+            else:
+                self.link.send_wire(*reply)
         wall, cpu = (time.perf_counter() - t0) * 1e6, (time.thread_time() - c0) * 1e6
         self._time("compute_us", wall)
         self._time("compute_cpu_us", cpu)
         self._time("off_cpu_us", max(wall - cpu, 0.0))
         self._time("step_us", (t2 - t1) * 1e6)
-        self.last_stamp, self.last_reply = stamp, reply
+        self.last_stamp, self.last_reply = stamp, (cmd, diag)
         self.steps += 1
         return None
+
+    def _reply_parts(self, cmd, diag, stamp: int) -> tuple:
+        """The (MessageWire, values) parts answering the state stamped ``stamp`` [us]: the
+        setpoint, then (if any) its diagnostics."""
+        reply = (codec.setpoint_fields(cmd, stamp, self.cfg.mode, self.cfg.limits, self.cfg.target),)
+        if diag is not None:
+            reply += (codec.diagnostics_fields(diag, stamp),)
+        return reply
 
     def _watch(self, t: float, visible: bool) -> None:
         """Log the feature leaving / re-entering the view at the state's time ``t`` [s]."""

@@ -237,6 +237,7 @@ class Link:
         self._rx: dict = {}
         self._confirm = getattr(transport, "confirm_source", None)
         self._group: tuple | None = None   # (FrameGroup, its sender (system, component), those as bytes): expect_group
+        self._read = None                  # the group's compiled reader (expect_group)
         if hasattr(transport, "on_reject"):
             transport.on_reject = self.reject
         if hasattr(transport, "on_stream_closed"):
@@ -262,15 +263,21 @@ class Link:
         components, e.g. its camera) only (None: from anyone)."""
         self.peer_ids = None if ids is None else frozenset((int(a), int(b)) for a, b in (ids, *more))
 
-    def expect_group(self, group: wire.FrameGroup | None, source: tuple[int, int] | None = None) -> None:
+    def expect_group(self, group: wire.FrameGroup | None, source: tuple[int, int] | None = None,
+                     read=None) -> None:
         """Read a datagram that is exactly ``group``'s frames, all from ``source`` (system,
         component), in one piece: :meth:`poll` and :meth:`drain` return it as one item
         ``(values, chunk)`` (``values`` as :meth:`FrameGroup.unpack` gives them) instead of its
         messages, after the checks the generic path makes (CRC, ids, signature, freshness) and
         with the same bookkeeping (counts, tlog, peer binding). Any other datagram, and one of
-        these that fails a check, goes the generic way. None: no group."""
+        these that fails a check, goes the generic way. None: no group.
+
+        ``read``: on an unsigned link, ``read(chunk)`` is asked first (a compiled reader of
+        :mod:`mavlink_bridge.loopjit`, which makes the same frame checks); what it returns,
+        unless None, is the item's ``values`` (None: :meth:`FrameGroup.unpack` decides)."""
         self._group = None if group is None else (group, (int(source[0]), int(source[1])),
                                                   bytes((int(source[0]), int(source[1]))))
+        self._read = read if group is not None and self._key is None else None
 
     def send(self, *msgs) -> None:
         """Encode ``msgs`` (pymavlink objects) and send them as one chunk."""
@@ -295,7 +302,12 @@ class Link:
         if chunk is None:
             self.send_wire(*parts)
             return
-        self.frames_sent += len(parts)
+        self.send_chunk(group, chunk)
+
+    def send_chunk(self, group: wire.FrameGroup, chunk: bytes) -> None:
+        """Send ``chunk``, ``group``'s frames packed already with this link's ``mav`` (sequence
+        numbers advanced: :meth:`FrameGroup.pack` or a writer of :mod:`mavlink_bridge.loopjit`)."""
+        self.frames_sent += len(group.wires)
         self._send(chunk, lambda: group.frames(chunk, self._key is not None))
 
     def _send(self, chunk: bytes, frames) -> None:
@@ -410,9 +422,11 @@ class Link:
         passes every check of :meth:`_check`, else None with nothing recorded."""
         group, (src, comp), ids = self._group
         signed = self._key is not None
-        values = group.unpack(data, signed, ids)
+        values = None if self._read is None else self._read(data)
         if values is None:
-            return None
+            values = group.unpack(data, signed, ids)
+            if values is None:
+                return None
         if self.peer_ids is not None and (src, comp) not in self.peer_ids:
             return None
         if signed:

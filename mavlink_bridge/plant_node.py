@@ -60,7 +60,7 @@ import numpy as np
 
 from controller.types import Command
 from fmu_plant import PARAMETER_DEFAULTS, FMUError, Plant
-from mavlink_bridge import codec
+from mavlink_bridge import codec, loopjit
 from mavlink_bridge.link import Link
 from mavlink_bridge.onboard import FailsafeConfig, FailsafeEpisode, InverseDynamics
 from mavlink_bridge.pacer import RealtimePacer
@@ -212,6 +212,9 @@ class PlantNode:
         self._last_hb: float | None = None
         self.heartbeats_sent = 0
         self.heartbeat_gap_max = 0.0        # longest wall time between two HEARTBEATs, s
+        #: the compiled state writer (mavlink_bridge.loopjit; unsigned links, one feature point)
+        self._writer: loopjit.StateWriter | None = None
+        self._vector: tuple = (None, None)  # (outputs dict, the output vector it was read from)
 
     @property
     def foreign_heartbeats(self) -> int:
@@ -349,10 +352,15 @@ class PlantNode:
             outputs = {**outputs, "visible": 0.0}
             if points is not None:
                 points = (points[0], np.zeros(len(points[1]), bool))
-        parts = codec.state_fields(outputs, t, points)
         self.published = stamp
         self.sent_at = {stamp: time.perf_counter()}
-        self.link.send_group(codec.STATE_GROUP, parts)
+        chunk = None
+        if self._writer is not None and outputs is self._vector[0]:       # one point, not occluded
+            chunk = self._writer.pack(self.link.mav, self._vector[1], t)
+        if chunk is not None:
+            self.link.send_chunk(codec.STATE_GROUP, chunk)     # the bytes send_group would send
+        else:
+            self.link.send_group(codec.STATE_GROUP, codec.state_fields(outputs, t, points))
         if self._round_trip_us is not None:
             self.round_trips.add(self._round_trip_us)
             self._round_trip_us = None
@@ -531,11 +539,17 @@ class PlantNode:
 
     def _read(self, plant: Plant) -> dict:
         """The FMU outputs by name; with several feature points also ``points`` = (pixels (n, 2)
-        px, visible (n,) bool) of Plant.features."""
-        y = plant.outputs()
+        px, visible (n,) bool) of Plant.features. The output vector they came from is kept for
+        :meth:`publish` (``_vector``)."""
+        vec = plant.output_vector()
+        y = dict(zip(plant.output_vector_names, vec.tolist()))
         if self.points is not None:
             pixels, _, visible = plant.features()
             y["points"] = (pixels, visible)
+        elif self._writer is None and self.link.cfg.signing_key is None:
+            self._writer = loopjit.StateWriter(plant.output_vector_names)
+            self._writer.warm_up()
+        self._vector = (y, vec)
         return y
 
     def _visible(self, y: dict) -> bool:

@@ -85,15 +85,20 @@ def _session_cache() -> Path:
 
 
 def _compile_controller() -> None:
-    """Compile the controller's kernels into the session cache once, first (about 30 s cold), so
-    that no test's controller process spends its first step compiling, whatever the test order."""
+    """Compile the controller's kernels and the loop's codec (mavlink_bridge.loopjit) into the
+    session cache once, first (about 35 s cold), so that no test's controller or plant process
+    spends its first step compiling, whatever the test order."""
     from controller import ControllerConfig, make_controller
     from controller import scenario_camera as sc
+    from mavlink_bridge import codec, loopjit
     from run_core.scenario import camera_from_params
 
     cam = camera_from_params()
     for variant in ("paper", "robust"):
         make_controller(ControllerConfig(variant=variant, theta0=sc.initial_theta(cam))).warm_up()
+    for fast in (loopjit.StateReader(codec.StateLimits(), (1, 1)), loopjit.ReplyWriter((1, 1)),
+                 loopjit.StateWriter(fmu_plant.OUTPUT_NAMES)):
+        fast.warm_up()
 
 
 @pytest.fixture(scope="session")

@@ -1,0 +1,220 @@
+"""The compiled readers and writers of the control loop (mavlink_bridge.loopjit) against the
+reference path (wire.FrameGroup + codec) and pymavlink: byte for byte, value for value, and the
+same verdict for every odd or corrupted datagram (a compiled one may only decline, never differ)."""
+from __future__ import annotations
+
+import math
+import random
+import struct
+
+import numpy as np
+import pytest
+
+from controller.types import Command
+from mavlink_bridge import codec, loopjit, wire
+from mavlink_bridge.link import Link, LinkConfig
+from mavlink_bridge.transport import MemoryTransport
+
+mav = wire.mav
+VEHICLE, CONTROLLER = (1, 1), (1, 191)
+NAMES = ("x", "y", "z", "vx", "vy", "vz", "phi", "theta", "psi", "p", "q", "r", "img_u", "img_v", "visible")
+EXTREMES = (0.0, -0.0, math.inf, -math.inf, math.nan, 3.4028234663852886e38, -1.401298464324817e-45,
+            1.17549435e-38, 7e-46, 1e-300, 123456.789)
+
+
+def _endpoint(ids):
+    return mav.MAVLink(None, *ids)
+
+
+def _outputs(rng, extreme, wide=1e3):
+    def one():
+        if extreme and rng.random() < 0.2:
+            return rng.choice(EXTREMES)
+        return rng.uniform(-wide, wide) if rng.random() < 0.5 else rng.uniform(-1.0, 1.0)
+    o = {n: one() for n in NAMES[:-1]}
+    o["visible"] = 1.0 if rng.random() < 0.8 else 0.0
+    return o
+
+
+def _ref_state(o, t, ids=VEHICLE, seq=0):
+    """The reference chunk of a state, and the endpoint after it (None: frame by frame)."""
+    m = _endpoint(ids)
+    m.seq = seq
+    try:
+        chunk = codec.STATE_GROUP.pack(m, codec.state_fields(o, t))
+    except OverflowError:                    # struct refuses a float beyond float32's range
+        chunk = "overflow"
+    return chunk, m
+
+
+@pytest.mark.parametrize("extreme", [False, True], ids=["random", "extreme"])
+def test_the_state_writer_packs_the_reference_bytes_or_declines_where_it_declines(extreme):
+    rng = random.Random(3)
+    writer = loopjit.StateWriter(NAMES)
+    declined = 0
+    for k in range(3000):
+        o, t, seq = _outputs(rng, extreme), rng.randrange(0, 10**7) * 0.002, rng.randrange(256)
+        ref, m_ref = _ref_state(o, t, seq=seq)
+        m = _endpoint(VEHICLE)
+        m.seq = seq
+        ours = writer.pack(m, np.array([o[n] for n in NAMES]), t)
+        if isinstance(ref, bytes):
+            assert ours == ref, (k, o, t)
+            assert (m.seq, m.total_packets_sent, m.total_bytes_sent) == (
+                m_ref.seq, m_ref.total_packets_sent, m_ref.total_bytes_sent)
+        else:                                # None (a payload ends in a zero byte) or an overflow
+            assert ours is None, (k, o, t, ref)
+            assert (m.seq, m.total_packets_sent) == (seq, 0)       # nothing advanced
+            declined += 1
+    assert 0 < declined < 3000 and (declined > 300) == extreme or not extreme
+
+
+def test_pymavlink_parses_the_written_state():
+    o = {n: 0.25 * (i + 1) for i, n in enumerate(NAMES)}
+    o["visible"] = 1.0
+    chunk = loopjit.StateWriter(NAMES).pack(_endpoint(VEHICLE), np.array([o[n] for n in NAMES]), 1.234)
+    rx = mav.MAVLink(None)
+    msgs = rx.parse_buffer(chunk)
+    assert [m.get_type() for m in msgs] == ["ATTITUDE", "LOCAL_POSITION_NED", "IMAGE_FEATURES"]
+    att, pos, feat = msgs
+    assert (att.time_boot_ms, pos.time_boot_ms, feat.time_usec) == (1234, 1234, 1234000)
+    assert (att.roll, pos.x, pos.vz, feat.u[0], feat.v[0], feat.count, feat.visible) == (
+        o["phi"], o["x"], o["vz"], o["img_u"], o["img_v"], 1, 1)
+    assert rx.total_receive_errors == 0
+
+
+def _state_chunk(rng, o, t, ids=VEHICLE):
+    return _ref_state(o, t, ids, rng.randrange(256))[0]
+
+
+def _corrupt(rng, chunk):
+    b = bytearray(chunk)
+    how = rng.randrange(4)
+    if how == 0:
+        b[rng.randrange(len(b))] ^= 1 << rng.randrange(8)          # a bit anywhere (CRC, header, payload)
+    elif how == 1:
+        return bytes(b[:rng.randrange(len(b))])                  # truncated
+    elif how == 2:
+        return bytes(b) + bytes([rng.randrange(256)])              # one byte too many
+    else:
+        i = rng.choice(codec.STATE_GROUP.starts[False])
+        b[i + rng.randrange(10)] = rng.randrange(256)            # a header byte
+    return bytes(b)
+
+
+def _reference_reading(chunk, limits):
+    """What the reference path takes from a chunk: None, or (z, stamps) when nominal."""
+    v = codec.STATE_GROUP.unpack(chunk, False, bytes(VEHICLE))
+    if v is None:
+        return None
+    if not (v[codec._COUNT] == 1 and v[codec._VISIBLE] & 1 and codec.state_values_problem(v, limits) is None):
+        return "judged"                      # taken whole, but judged by the reference path
+    z = np.empty(15)
+    codec.pack_state(v, z)
+    return z, codec.state_values_times(v)
+
+
+@pytest.mark.parametrize("extreme", [False, True], ids=["random", "extreme"])
+def test_the_state_reader_takes_what_the_reference_takes_with_the_same_values(extreme):
+    rng = random.Random(5)
+    limits = codec.StateLimits(angle_max_rad=3.0, rate_max_rad_s=3.3)
+    reader = loopjit.StateReader(limits, VEHICLE)
+    seen = {"taken": 0, "declined": 0}
+    for k in range(3000):
+        o, t = _outputs(rng, extreme, wide=3.5), rng.randrange(0, 10**6) * 0.002
+        chunk = _state_chunk(rng, o, t, VEHICLE if rng.random() < 0.9 else (1, 2))
+        if not isinstance(chunk, bytes):
+            continue
+        if rng.random() < 0.3:
+            chunk = _corrupt(rng, chunk)
+        ref, ours = _reference_reading(chunk, limits), reader.read(chunk)
+        if isinstance(ref, tuple):
+            assert ours is not None, (k, o)
+            assert np.array_equal(ours[:15], ref[0], equal_nan=True) and tuple(ours[15:]) == ref[1]
+            seen["taken"] += 1
+        else:
+            assert ours is None, (k, o, ref)
+            seen["declined"] += 1
+    assert seen["taken"] > 100 and seen["declined"] > 100
+
+
+def test_the_state_reader_declines_a_stamp_that_a_float_cannot_hold():
+    o = {n: 1.0 for n in NAMES}
+    m = _endpoint(VEHICLE)
+    parts = list(codec.state_fields(o, 1.0))
+    w, feat = parts[2]
+    parts[2] = (w, (2**53 + 1, *feat[1:]))
+    chunk = codec.STATE_GROUP.pack(m, parts)
+    assert codec.STATE_GROUP.unpack(chunk, False, bytes(VEHICLE)) is not None
+    assert loopjit.StateReader(codec.StateLimits(), VEHICLE).read(chunk) is None
+
+
+def _diag(rng, extreme):
+    if extreme:
+        return tuple(rng.choice(EXTREMES) for _ in range(4))
+    return (rng.uniform(0, 10), rng.uniform(0, 1e3), rng.uniform(-1, 1), rng.choice((0.0, rng.uniform(-1, 1))))
+
+
+@pytest.mark.parametrize("extreme", [False, True], ids=["random", "extreme"])
+def test_the_reply_writer_packs_the_reference_bytes_or_declines_where_it_declines(extreme):
+    rng = random.Random(7)
+    limits = codec.SetpointLimits()
+    writer = loopjit.ReplyWriter(VEHICLE)
+    group = codec.REPLY_GROUPS["torque"]
+    outcomes = set()
+    for k in range(3000):
+        pick = (lambda: rng.choice(EXTREMES)) if extreme else (lambda: rng.uniform(-30, 30))
+        cmd = Command(abs(pick()), np.array([pick(), pick(), pick()]), np.full(3, np.nan))
+        diag, stamp, seq = _diag(rng, extreme), rng.randrange(0, 2**40), rng.randrange(256)
+        m_ref, m = _endpoint(CONTROLLER), _endpoint(CONTROLLER)
+        m_ref.seq = m.seq = seq
+        try:
+            ref = group.pack(m_ref, (codec.setpoint_fields(cmd, stamp, "torque", limits, VEHICLE),
+                                     codec.diagnostics_fields(diag, stamp)))
+        except OverflowError:
+            ref = None
+        ours = writer.pack(m, stamp, cmd.u, cmd.tau, diag)
+        assert ours == ref, (k, cmd, diag, stamp)
+        assert (m.seq, m.total_packets_sent, m.total_bytes_sent) == (
+            m_ref.seq, m_ref.total_packets_sent, m_ref.total_bytes_sent) if ref else m.seq == seq
+        outcomes.add(ref is None)
+    assert outcomes == ({False, True} if extreme else {False, True})
+
+
+def test_a_link_reads_through_the_compiled_reader_and_keeps_its_bookkeeping(tmp_path):
+    """Link.expect_group(read=...): the reader's result is the item's values; counts, peer
+    binding and the tlog as for the struct path; a declined chunk still goes the reference way."""
+    a, b = MemoryTransport.pair()
+    tx = Link(a, LinkConfig(*VEHICLE))
+    rx = Link(b, LinkConfig(*CONTROLLER, tlog=str(tmp_path / "rx.tlog")))
+    rx.expect_peer(VEHICLE)
+    reader = loopjit.StateReader(codec.StateLimits(), VEHICLE)
+    rx.expect_group(codec.STATE_GROUP, VEHICLE, read=reader.read)
+    o = {**{n: 0.5 for n in NAMES}, "visible": 1.0}
+    tx.send_group(codec.STATE_GROUP, codec.state_fields(o, 0.002))            # nominal: compiled
+    tx.send_group(codec.STATE_GROUP, codec.state_fields({**o, "x": math.nan}, 0.004))   # judged by the node
+    got = rx.poll(1.0) + rx.poll(1.0)
+    assert [m[0].__class__ for m in got] == [np.ndarray, tuple]
+    assert got[0][0][17] == 2000 and math.isnan(got[1][0][codec.STATE_GROUP.at(1, "x")])
+    assert rx.frames_received == 6 and rx.rejected == 0
+    rx.close()
+    data = (tmp_path / "rx.tlog").read_bytes()
+    assert len(data) == 2 * (codec.STATE_GROUP.size(False) + 3 * 8)
+
+
+def test_a_signed_link_never_uses_a_compiled_reader():
+    a, _ = MemoryTransport.pair()
+    rx = Link(a, LinkConfig(*CONTROLLER, bytes(range(32))))
+    rx.expect_group(codec.STATE_GROUP, VEHICLE, read=lambda chunk: pytest.fail("asked"))
+    assert rx._read is None
+
+
+def test_the_plan_covers_every_byte_of_each_payload():
+    for group in (codec.STATE_GROUP, *codec.REPLY_GROUPS.values()):
+        plan = loopjit.group_plan(group)
+        nf, nv = plan[0], plan[1]
+        fields = plan[3 + 4 * nf:].reshape(nv, 2)
+        covered = sum(loopjit._WIDTH[k] for k in fields[:, 1])
+        assert covered == sum(w._size for w in group.wires)
+        assert plan[2] == group.size(False) == struct.calcsize("<" + "".join(
+            "12x" for _ in group.wires)) + sum(w._size for w in group.wires)
