@@ -5,7 +5,7 @@ links only.
 
 Why: the ``struct`` path of :class:`mavlink_bridge.wire.FrameGroup` costs the loop a few dozen
 small Python operations per datagram (slices, CRC calls, tuples, judges, the packed measurement);
-here each datagram is one call. What: three readers and writers, each a twin of the reference
+here each datagram is one call. What: four readers and writers, each a twin of the reference
 path for the **usual** case only, that declines (returns None) for anything else, which then goes
 the reference way and is judged and counted there, by name:
 
@@ -16,6 +16,9 @@ the reference way and is judged and counted there, by name:
 - :class:`ReplyWriter` (controller, torque mode): the Command and ``trace()`` answering a state
   -> the reply datagram :meth:`FrameGroup.pack` writes for ``codec.setpoint_fields`` +
   ``diagnostics_fields``.
+- :class:`ReplyReader` (plant, torque mode): a reply datagram -> its setpoint and diagnostics,
+  when ``codec.reply_values`` finds nothing wrong with either (target, finite, in range; no
+  infinite diagnostic, no negative norm).
 - :class:`StateWriter` (plant): the FMU's output vector at t -> the state datagram of
   ``codec.state_fields`` (one feature point).
 
@@ -201,6 +204,32 @@ def _put_reply(buf, plan, seq, src, comp, vals, pos, stamp, u, tau, diag):
 
 
 @njit
+def _take_torque_reply(chunk, plan, src, comp, pos, lim, us0, us1, vals, out):
+    """Plant, torque mode: a reply chunk -> out = (time_usec, thrust, tau (3), the diagnostics'
+    time_usec, theta_hat_norm, e_norm, e1 (2)) when ``codec.reply_values`` would find nothing
+    wrong with either message; False to decline. ``pos``: the positions of those ten values,
+    then of target_system, target_component; ``lim``: thrust_max_n, tau_max (3)."""
+    if not _read(chunk, plan, src, comp, vals):
+        return False
+    if vals[pos[10]] != us0 or vals[pos[11]] != us1:
+        return False
+    for i in range(10):
+        out[i] = vals[pos[i]]
+    for i in range(1, 5):
+        if not np.isfinite(out[i]):
+            return False
+    if not (out[1] >= 0.0 and out[1] <= lim[0]):
+        return False
+    for i in range(3):
+        if abs(out[2 + i]) > lim[1 + i]:
+            return False
+    for i in range(6, 10):
+        if np.isinf(out[i]):
+            return False
+    return not (out[6] < 0.0 or out[7] < 0.0)
+
+
+@njit
 def _put_state(buf, plan, seq, src, comp, vals, y, ymap, tpos, ms, usec):
     """Plant: the state chunk of one step from the output vector ``y``: vals[ymap[2i]] =
     y[ymap[2i + 1]]; the times (``tpos[0:3]``: positions of the two time_boot_ms and of
@@ -312,6 +341,43 @@ class ReplyWriter(_Group):
                           self.pos, stamp, u, tau, diag):
             return None
         return self._sent(mavlink)
+
+
+class ReplyReader(_Group):
+    """Plant, torque mode: a reply datagram -> its setpoint and diagnostics (module docstring).
+
+    Parameters
+    ----------
+    limits : codec.SetpointLimits
+    us : (int, int)
+        The vehicle's (system, component): the setpoint's target.
+    source : (int, int)
+        The controller's (system, component), the sender of every frame.
+    """
+
+    def __init__(self, limits: codec.SetpointLimits, us: tuple[int, int], source: tuple[int, int]):
+        g = codec.REPLY_GROUPS["torque"]
+        super().__init__(g)
+        tau = g.at(0, "tau")
+        self.pos = np.array([g.at(0, "time_usec"), g.at(0, "thrust"), tau, tau + 1, tau + 2,
+                             g.at(1, "time_usec"), g.at(1, "theta_hat_norm"), g.at(1, "e_norm"),
+                             g.at(1, "e1"), g.at(1, "e1") + 1,
+                             g.at(0, "target_system"), g.at(0, "target_component")], np.int64)
+        self.lim = np.array([limits.thrust_max_n, *limits.tau_max], float)
+        self.us, self.src, self.comp = (int(us[0]), int(us[1])), int(source[0]), int(source[1])
+
+    def warm_up(self) -> None:
+        self.read(bytes(self.group.size(False)))
+
+    def read(self, chunk: bytes) -> np.ndarray | None:
+        """A new (10,) array: THRUST_TORQUE_SETPOINT's time_usec, thrust [N], tau (3) [N], then
+        IBVS_DIAGNOSTICS' time_usec, theta_hat_norm, e_norm, e1 (2); None to decline (the
+        reference path judges the chunk and names what is wrong)."""
+        out = np.empty(10)
+        if _take_torque_reply(chunk, self.plan, self.src, self.comp, self.pos, self.lim, self.us[0],
+                              self.us[1], self.vals, out):
+            return out
+        return None
 
 
 class StateWriter(_Group):

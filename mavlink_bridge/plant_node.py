@@ -161,7 +161,13 @@ class PlantNode:
     def __init__(self, link: Link, cfg: PlantNodeConfig):
         self.link, self.cfg = link, cfg
         link.expect_peer(cfg.controller_ids)
-        link.expect_group(codec.REPLY_GROUPS[cfg.controller_mode], cfg.controller_ids)
+        #: the compiled reply reader (mavlink_bridge.loopjit; unsigned links, torque mode)
+        self._reader = None
+        if link.cfg.signing_key is None and cfg.controller_mode == "torque":
+            self._reader = loopjit.ReplyReader(cfg.limits, (link.cfg.sysid, link.cfg.compid), cfg.controller_ids)
+            self._reader.warm_up()
+        link.expect_group(codec.REPLY_GROUPS[cfg.controller_mode], cfg.controller_ids,
+                          read=None if self._reader is None else self._reader.read)
         self.us = (link.cfg.sysid, link.cfg.compid)
         self.published = -1                 # stamp [us] of the newest published state
         self.setpoints: dict[int, codec.Setpoint] = {}
@@ -239,9 +245,14 @@ class PlantNode:
             elif mid == mav.MAVLINK_MSG_ID_COMMAND_LONG:
                 self._on_command(m)
 
-    def _take_reply(self, v: tuple) -> None:
-        """A whole reply datagram (``v``: its REPLY_GROUPS values): its setpoint, then its
+    def _take_reply(self, v) -> None:
+        """A whole reply datagram (``v``: its REPLY_GROUPS values, or the compiled reader's (10,)
+        array of a setpoint and diagnostics it found nothing wrong with): its setpoint, then its
         diagnostics, each judged as when it comes alone."""
+        if v.__class__ is np.ndarray:
+            self._on_decoded_setpoint(codec.Setpoint(int(v[0]), float(v[1]), v[2:5], None))
+            self._keep_diagnostics(int(v[5]), float(v[6]), float(v[7]), float(v[8]), float(v[9]))
+            return
         sp, (stamp, *diag) = codec.reply_values(self.cfg.controller_mode, v, self.cfg.limits, self.us)
         self._on_decoded_setpoint(sp)
         self._on_diagnostics_values(stamp, *diag)
@@ -257,6 +268,15 @@ class PlantNode:
         bad = codec.diagnostics_values_problem(theta_hat_norm, e_norm, e1_u, e1_v)
         if bad is not None:
             self.link.reject(bad)
+            return
+        self._keep_diagnostics(stamp, theta_hat_norm, e_norm, e1_u, e1_v, checked=True)
+
+    def _keep_diagnostics(self, stamp: int, theta_hat_norm: float, e_norm: float, e1_u: float, e1_v: float,
+                          checked: bool = False) -> None:
+        """Diagnostics whose values passed their check (the stamp is checked here unless
+        ``checked``): kept for the row of their step."""
+        if not checked and not 0 <= stamp <= self.published:
+            self.link.reject("future_stamp")
             return
         self.diag_seen = True
         diag = {"theta_hat_norm": theta_hat_norm, "e_norm": e_norm, "e1": (e1_u, e1_v)}

@@ -97,6 +97,7 @@ def _compile_controller() -> None:
     for variant in ("paper", "robust"):
         make_controller(ControllerConfig(variant=variant, theta0=sc.initial_theta(cam))).warm_up()
     for fast in (loopjit.StateReader(codec.StateLimits(), (1, 1)), loopjit.ReplyWriter((1, 1)),
+                 loopjit.ReplyReader(codec.SetpointLimits(), (1, 1), (1, 191)),
                  loopjit.StateWriter(fmu_plant.OUTPUT_NAMES)):
         fast.warm_up()
 

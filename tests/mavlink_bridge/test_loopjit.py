@@ -181,6 +181,58 @@ def test_the_reply_writer_packs_the_reference_bytes_or_declines_where_it_decline
     assert outcomes == ({False, True} if extreme else {False, True})
 
 
+def _reference_reply(chunk, limits):
+    """What the reference path takes from a reply chunk: None, or the ten values when the
+    setpoint and its diagnostics pass their judges."""
+    v = codec.REPLY_GROUPS["torque"].unpack(chunk, False, bytes(CONTROLLER))
+    if v is None:
+        return None
+    sp, (stamp, *diag) = codec.reply_values("torque", v, limits, VEHICLE)
+    if isinstance(sp, str) or codec.diagnostics_values_problem(*diag) is not None:
+        return "judged"
+    return (sp.stamp_usec, sp.u, *sp.tau, stamp, *diag)
+
+
+@pytest.mark.parametrize("extreme", [False, True], ids=["random", "extreme"])
+def test_the_reply_reader_takes_what_the_reference_takes_with_the_same_values(extreme):
+    rng = random.Random(11)
+    limits = codec.SetpointLimits(thrust_max_n=80.0, tau_max=(5.0, 6.0, 7.0))
+    reader = loopjit.ReplyReader(limits, VEHICLE, CONTROLLER)
+    group = codec.REPLY_GROUPS["torque"]
+    seen = {"taken": 0, "declined": 0}
+    for k in range(4000):
+        pick = (lambda: rng.choice(EXTREMES)) if extreme and rng.random() < 0.3 else (lambda: rng.uniform(-9, 9))
+        cmd = Command(rng.uniform(-5, 90) if rng.random() < 0.9 else pick(), np.array([pick(), pick(), pick()]),
+                      np.full(3, np.nan))
+        diag = _diag(rng, extreme and rng.random() < 0.5)
+        if rng.random() < 0.1:
+            diag = (-1.0, *diag[1:])
+        target = VEHICLE if rng.random() < 0.9 else (1, 7)
+        sender = CONTROLLER if rng.random() < 0.95 else (2, 191)
+        m = _endpoint(sender)
+        m.seq = rng.randrange(256)
+        try:
+            chunk = group.pack(m, (codec.setpoint_fields(cmd, rng.randrange(2**40), "torque", limits, target),
+                                   codec.diagnostics_fields(diag, rng.randrange(2**40))))
+        except OverflowError:
+            continue
+        if chunk is None:
+            continue
+        if rng.random() < 0.2:
+            b = bytearray(chunk)
+            b[rng.randrange(len(b))] ^= 1 << rng.randrange(8)
+            chunk = bytes(b)
+        ref, ours = _reference_reply(chunk, limits), reader.read(chunk)
+        if isinstance(ref, tuple):
+            assert ours is not None, (k, cmd, diag)
+            assert np.array_equal(ours, np.array(ref, float), equal_nan=True)
+            seen["taken"] += 1
+        else:
+            assert ours is None, (k, cmd, diag, ref)
+            seen["declined"] += 1
+    assert seen["taken"] > 150 and seen["declined"] > 300
+
+
 def test_a_link_reads_through_the_compiled_reader_and_keeps_its_bookkeeping(tmp_path):
     """Link.expect_group(read=...): the reader's result is the item's values; counts, peer
     binding and the tlog as for the struct path; a declined chunk still goes the reference way."""
