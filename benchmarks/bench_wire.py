@@ -152,7 +152,7 @@ def measure(n: int, repeat: int, signed: bool) -> dict:
             codec.STATE_GROUP, sw.pack(plant.mav, y, i * 0.002)), n, repeat)
         drop(plant_rx)
         res["reply_send_compiled"] = _time(lambda i: ctrl.send_chunk(
-            group, rw.pack(ctrl.mav, 2000 * i, cmd.u, cmd.tau, (1.0, 2.0, 3.0, 4.0))), n, repeat)
+            group, rw.pack(ctrl.mav, 2000 * i, cmd.u, cmd.tau, cmd.rates_sp, (1.0, 2.0, 3.0, 4.0))), n, repeat)
         drop(ctrl_rx)
 
         def compiled_link():

@@ -335,14 +335,14 @@ class ControllerNode:
         if self.cfg.diagnostics:
             diag = self._trace() if self._trace is not None else self.ctrl.diagnostics()
         t2 = time.perf_counter()
-        if not all(map(math.isfinite, (cmd.u, *cmd.tau, *cmd.rates_sp))):
-            return self._exit(EXIT_BAD_COMMAND, f"controller produced a non-finite command at t = "
-                                                f"{t:.3f} s; nothing sent")
         chunk = None
-        if self._writer is not None and diag.__class__ is tuple:
-            chunk = self._writer.pack(self.link.mav, stamp, cmd.u, cmd.tau, diag)
+        if self._writer is not None and diag.__class__ is tuple:    # (declines a non-finite command)
+            chunk = self._writer.pack(self.link.mav, stamp, cmd.u, cmd.tau, cmd.rates_sp, diag)
         if chunk is not None:
             self.link.send_chunk(self._writer.group, chunk)       # the bytes send_group would send
+        elif not all(map(math.isfinite, (cmd.u, *cmd.tau, *cmd.rates_sp))):
+            return self._exit(EXIT_BAD_COMMAND, f"controller produced a non-finite command at t = "
+                                                f"{t:.3f} s; nothing sent")
         else:
             reply = self._reply_parts(cmd, diag, stamp)
             if diag is not None:

@@ -15,7 +15,8 @@ the reference way and is judged and counted there, by name:
   finite and in range).
 - :class:`ReplyWriter` (controller, torque mode): the Command and ``trace()`` answering a state
   -> the reply datagram :meth:`FrameGroup.pack` writes for ``codec.setpoint_fields`` +
-  ``diagnostics_fields``.
+  ``diagnostics_fields``, when the command is finite throughout (else the node's own check
+  refuses to send it).
 - :class:`ReplyReader` (plant, torque mode): a reply datagram -> its setpoint and diagnostics,
   when ``codec.reply_values`` finds nothing wrong with either (target, finite, in range; no
   infinite diagnostic, no negative norm).
@@ -189,9 +190,15 @@ def _take_state(chunk, plan, src, comp, pos, maxima, vals, out):
 
 
 @njit
-def _put_reply(buf, plan, seq, src, comp, vals, pos, stamp, u, tau, diag):
+def _put_reply(buf, plan, seq, src, comp, vals, pos, stamp, u, tau, rates, diag):
     """Controller: the reply chunk of one step into ``buf``: at the positions ``pos`` the stamp,
-    u, tau (3,), the stamp again and the four diagnostics (the rest as ``vals`` holds it)."""
+    u, tau (3,), the stamp again and the four diagnostics (the rest as ``vals`` holds it); False
+    when u, tau or the rates (3,) are not all finite (the node's check then names it)."""
+    if not np.isfinite(u):
+        return False
+    for i in range(3):
+        if not (np.isfinite(tau[i]) and np.isfinite(rates[i])):
+            return False
     vals[pos[0]] = stamp
     vals[pos[1]] = u
     vals[pos[2]] = tau[0]
@@ -332,13 +339,15 @@ class ReplyWriter(_Group):
                              *(flat.index(x) for x in m[4:])], np.int64)
         self.vals[:] = flat
     def warm_up(self) -> None:
-        _put_reply(self.buf, self.plan, 0, 1, 1, self.vals, self.pos, 0, 0.0, np.zeros(3), (0.0,) * 4)
+        _put_reply(self.buf, self.plan, 0, 1, 1, self.vals, self.pos, 0, 0.0, np.zeros(3), np.zeros(3), (0.0,) * 4)
 
-    def pack(self, mavlink, stamp: int, u: float, tau, diag: tuple) -> bytes | None:
-        """The chunk of THRUST_TORQUE_SETPOINT(stamp, u, tau) + IBVS_DIAGNOSTICS(stamp, diag);
-        advances ``mavlink`` as FrameGroup.pack does; None (nothing advanced) to decline."""
+    def pack(self, mavlink, stamp: int, u: float, tau, rates, diag: tuple) -> bytes | None:
+        """The chunk of THRUST_TORQUE_SETPOINT(stamp, u, tau) + IBVS_DIAGNOSTICS(stamp, diag) of
+        a command (u [N], tau (3,) [N], rates (3,) [rad/s]: a Command's) that is finite
+        throughout; advances ``mavlink`` as FrameGroup.pack does; None (nothing advanced) to
+        decline."""
         if not _put_reply(self.buf, self.plan, mavlink.seq, mavlink.srcSystem, mavlink.srcComponent, self.vals,
-                          self.pos, stamp, u, tau, diag):
+                          self.pos, stamp, u, tau, rates, diag):
             return None
         return self._sent(mavlink)
 

@@ -173,7 +173,9 @@ def test_the_reply_writer_packs_the_reference_bytes_or_declines_where_it_decline
                                      codec.diagnostics_fields(diag, stamp)))
         except OverflowError:
             ref = None
-        ours = writer.pack(m, stamp, cmd.u, cmd.tau, diag)
+        ours = writer.pack(m, stamp, cmd.u, cmd.tau, np.zeros(3), diag)
+        if not all(map(math.isfinite, (cmd.u, *cmd.tau))):
+            ref = None                       # a non-finite command: the node refuses to send it
         assert ours == ref, (k, cmd, diag, stamp)
         assert (m.seq, m.total_packets_sent, m.total_bytes_sent) == (
             m_ref.seq, m_ref.total_packets_sent, m_ref.total_bytes_sent) if ref else m.seq == seq
@@ -233,6 +235,17 @@ def test_the_reply_reader_takes_what_the_reference_takes_with_the_same_values(ex
     assert seen["taken"] > 150 and seen["declined"] > 300
 
 
+def test_the_reply_writer_declines_a_command_that_is_not_finite():
+    writer = loopjit.ReplyWriter(VEHICLE)
+    ok = dict(u=40.0, tau=np.zeros(3), rates=np.zeros(3))
+    assert writer.pack(_endpoint(CONTROLLER), 2000, ok["u"], ok["tau"], ok["rates"], (1.0,) * 4) is not None
+    for name, bad in (("u", math.nan), ("tau", np.array([0.0, math.inf, 0.0])), ("rates", np.array([0.0, 0.0, math.nan]))):
+        m = _endpoint(CONTROLLER)
+        args = {**ok, name: bad}
+        assert writer.pack(m, 2000, args["u"], args["tau"], args["rates"], (math.nan,) * 4) is None, name
+        assert m.seq == 0 and m.total_packets_sent == 0
+
+
 def test_a_link_reads_through_the_compiled_reader_and_keeps_its_bookkeeping(tmp_path):
     """Link.expect_group(read=...): the reader's result is the item's values; counts, peer
     binding and the tlog as for the struct path; a declined chunk still goes the reference way."""
@@ -270,3 +283,37 @@ def test_the_plan_covers_every_byte_of_each_payload():
         assert covered == sum(w._size for w in group.wires)
         assert plan[2] == group.size(False) == struct.calcsize("<" + "".join(
             "12x" for _ in group.wires)) + sum(w._size for w in group.wires)
+
+
+class _NanController:
+    """A controller plug-in that goes wrong: a NaN thrust at its first step."""
+
+    def __init__(self, with_trace: bool):
+        if with_trace:
+            self.trace = lambda: (1.0, 2.0, 3.0, 4.0)
+
+    def step_packed(self, t, z):
+        return Command(math.nan, np.zeros(3), np.zeros(3))
+
+    def diagnostics(self):
+        return {}
+
+
+@pytest.mark.parametrize("with_trace", [True, False], ids=["compiled_writer", "reference"])
+def test_a_non_finite_command_is_never_sent_on_either_path(with_trace):
+    """The compiled writer declines the command and the node's own check ends the run with exit
+    status 4, nothing sent, exactly as without it."""
+    from mavlink_bridge.controller_node import EXIT_BAD_COMMAND, ControllerNode, ControllerNodeConfig
+
+    a, b = MemoryTransport.pair()
+    vehicle = Link(a, LinkConfig(*VEHICLE))
+    node = ControllerNode(Link(b, LinkConfig(*CONTROLLER)), _NanController(with_trace),
+                          ControllerNodeConfig(target=VEHICLE, startup_timeout_s=2.0))
+    assert (node._writer is not None) == with_trace
+    vehicle.send_group(codec.STATE_GROUP, codec.state_fields({**{n: 0.5 for n in NAMES}, "visible": 1.0}, 0.002))
+    assert node.run() == EXIT_BAD_COMMAND and "non-finite command" in node.message
+    got = []
+    while (item := vehicle.poll(0.0)) or not vehicle.transport._rx.empty():
+        got += item
+    assert not any(m.get_msgId() == mav.MAVLINK_MSG_ID_THRUST_TORQUE_SETPOINT for m in got)
+    assert any(m.get_msgId() == mav.MAVLINK_MSG_ID_HEARTBEAT for m in got)
