@@ -18,8 +18,8 @@ Per step and per side, what each end of a lockstep run does with the two datagra
 - ``reply_send`` / ``reply_read``: the same for the controller's setpoint + diagnostics and the
   plant node's ``codec.reply_values`` / ``codec.decode_setpoint``.
 - ``compiled`` (unsigned only): ``StateWriter.pack`` + ``Link.send_chunk``; a link reading
-  through ``StateReader.read`` + copying z out; ``ReplyWriter.pack`` + ``Link.send_chunk``; the
-  reply is read the ``fast`` way (no compiled reader of it).
+  through ``StateReader.read`` + copying z out; ``ReplyWriter.pack`` + ``Link.send_chunk``; a
+  link reading through ``ReplyReader.read`` + the Setpoint.
 
 Prints one JSON object: medians over ``--repeat`` blocks of ``--n`` calls, us per call, and
 ``ratio_<what>`` = generic / fast, ``ratio_compiled_<what>`` = fast / compiled. Cold-cache costs in the alternating loop are 2-4x these (README).
@@ -164,7 +164,19 @@ def measure(n: int, repeat: int, signed: bool) -> dict:
             z[:] = items[0][0][:15]
 
         res["state_read_compiled"] = read(compiled_link, judge_state_compiled, state_chunks())
-        res["reply_read_compiled"] = res["reply_read_fast"]
+        rr = loopjit.ReplyReader(limits, VEHICLE, CONTROLLER)
+        rr.warm_up()
+
+        def compiled_reply_link():
+            link, other = _link(VEHICLE, key, CONTROLLER)
+            link.expect_group(group, CONTROLLER, read=rr.read)
+            return link, other
+
+        def judge_reply_compiled(items):
+            v = items[0][0]
+            codec.Setpoint(int(v[0]), float(v[1]), v[2:5], None)
+
+        res["reply_read_compiled"] = read(compiled_reply_link, judge_reply_compiled, reply_chunks())
     out = {k: round(v, 2) for k, v in res.items()}
     for what in ("state_send", "state_read", "reply_send", "reply_read"):
         out[f"ratio_{what}"] = round(res[f"{what}_generic"] / res[f"{what}_fast"], 2)
@@ -173,7 +185,7 @@ def measure(n: int, repeat: int, signed: bool) -> dict:
     out |= {"step_fast_us": round(fast, 2), "step_generic_us": round(generic, 2),
             "ratio_step": round(generic / fast, 2)}
     if not signed:
-        for what in ("state_send", "state_read", "reply_send"):
+        for what in ("state_send", "state_read", "reply_send", "reply_read"):
             out[f"ratio_compiled_{what}"] = round(res[f"{what}_fast"] / res[f"{what}_compiled"], 2)
         compiled = sum(res[f"{w}_compiled"] for w in ("state_send", "state_read", "reply_send", "reply_read"))
         out |= {"step_compiled_us": round(compiled, 2), "ratio_compiled_step": round(fast / compiled, 2)}
