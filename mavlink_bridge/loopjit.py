@@ -83,6 +83,21 @@ def _crc(buf, a, e, extra):
 
 
 @njit
+def _scratch():
+    """One uint32 and one uint64 cell, and their float32 / float64 views (bit casts)."""
+    u4 = np.empty(1, np.uint32)
+    u8 = np.empty(1, np.uint64)
+    return u4, u8, u4.view(np.float32), u8.view(np.float64)
+
+
+@njit
+def _value_at(plan, nf, j):
+    """(offset in the chunk, type code) of the j-th value of a plan with ``nf`` frames."""
+    base = 3 + 4 * nf + 2 * j
+    return plan[base], plan[base + 1]
+
+
+@njit
 def _read(chunk, plan, src, comp, out):
     """FrameGroup.unpack of an unsigned chunk into ``out`` (float64, the values in order); False
     where it returns None, and for an integer beyond 2**53 (not exact in a float64)."""
@@ -100,12 +115,9 @@ def _read(chunk, plan, src, comp, out):
         e = a + 10 + n
         if _crc(chunk, a + 1, e, extra) != (chunk[e] | (chunk[e + 1] << 8)):
             return False
-    u4 = np.empty(1, np.uint32)
-    u8 = np.empty(1, np.uint64)
-    f4, f8 = u4.view(np.float32), u8.view(np.float64)
-    base = 3 + 4 * nf
+    u4, u8, f4, f8 = _scratch()
     for j in range(nv):
-        off, kind = plan[base + 2 * j], plan[base + 2 * j + 1]
+        off, kind = _value_at(plan, nf, j)
         width = 4 if kind == 4 else (8 if kind == 5 else 1 << kind)
         u = np.uint64(0)
         for i in range(width):
@@ -129,12 +141,9 @@ def _write(buf, plan, seq, src, comp, vals):
     ``buf``; False (``buf`` garbage) where ``struct`` would refuse a value or a payload ends in
     a zero byte."""
     nf, nv = plan[0], plan[1]
-    u4 = np.empty(1, np.uint32)
-    u8 = np.empty(1, np.uint64)
-    f4, f8 = u4.view(np.float32), u8.view(np.float64)
-    base = 3 + 4 * nf
+    u4, u8, f4, f8 = _scratch()
     for j in range(nv):
-        off, kind = plan[base + 2 * j], plan[base + 2 * j + 1]
+        off, kind = _value_at(plan, nf, j)
         x = vals[j]
         if kind == 4:
             f4[0] = np.float32(x)
