@@ -161,6 +161,7 @@ def measure(n: int, repeat: int, signed: bool) -> dict:
             return link, other
 
         def judge_state_compiled(items):
+            assert items[0][0].__class__ is np.ndarray, "the compiled reader declined"
             z[:] = items[0][0][:15]
 
         res["state_read_compiled"] = read(compiled_link, judge_state_compiled, state_chunks())
@@ -174,6 +175,7 @@ def measure(n: int, repeat: int, signed: bool) -> dict:
 
         def judge_reply_compiled(items):
             v = items[0][0]
+            assert v.__class__ is np.ndarray, "the compiled reader declined"
             codec.Setpoint(int(v[0]), float(v[1]), v[2:5], None)
 
         res["reply_read_compiled"] = read(compiled_reply_link, judge_reply_compiled, reply_chunks())

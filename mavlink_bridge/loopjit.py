@@ -38,6 +38,8 @@ import struct
 
 import numpy as np
 
+from numba.core.errors import TypingError
+
 from controller.jit import njit
 from controller.types import Command
 from mavlink_bridge import codec, wire
@@ -347,6 +349,9 @@ class ReplyWriter(_Group):
         self.pos = np.array([stamps[0], *(flat.index(x) for x in m[:4]), stamps[1],
                              *(flat.index(x) for x in m[4:])], np.int64)
         self.vals[:] = flat
+        #: set when the arguments of a call could not be typed (then the writer always declines)
+        self.untyped = False
+
     def warm_up(self) -> None:
         _put_reply(self.buf, self.plan, 0, 1, 1, self.vals, self.pos, 0, 0.0, np.zeros(3), np.zeros(3), (0.0,) * 4)
 
@@ -355,8 +360,15 @@ class ReplyWriter(_Group):
         a command (u [N], tau (3,) [N], rates (3,) [rad/s]: a Command's) that is finite
         throughout; advances ``mavlink`` as FrameGroup.pack does; None (nothing advanced) to
         decline."""
-        if not _put_reply(self.buf, self.plan, mavlink.seq, mavlink.srcSystem, mavlink.srcComponent, self.vals,
-                          self.pos, stamp, u, tau, rates, diag):
+        if stamp > _EXACT or self.untyped:  # not exact as a float64 / arguments it cannot take
+            return None
+        try:
+            done = _put_reply(self.buf, self.plan, mavlink.seq, mavlink.srcSystem, mavlink.srcComponent,
+                              self.vals, self.pos, stamp, u, tau, rates, diag)
+        except TypingError:                  # e.g. a plug-in's trace() with an int in it: the struct
+            self.untyped = True              # path from now on (no compile attempt per step)
+            return None
+        if not done:
             return None
         return self._sent(mavlink)
 

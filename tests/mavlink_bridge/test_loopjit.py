@@ -4,6 +4,7 @@ same verdict for every odd or corrupted datagram (a compiled one may only declin
 from __future__ import annotations
 
 import math
+import os
 import random
 import struct
 
@@ -16,6 +17,7 @@ from mavlink_bridge.link import Link, LinkConfig
 from mavlink_bridge.transport import MemoryTransport
 
 mav = wire.mav
+NUMBA_INTERPRETED = os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0")
 VEHICLE, CONTROLLER = (1, 1), (1, 191)
 NAMES = ("x", "y", "z", "vx", "vy", "vz", "phi", "theta", "psi", "p", "q", "r", "img_u", "img_v", "visible")
 EXTREMES = (0.0, -0.0, math.inf, -math.inf, math.nan, 3.4028234663852886e38, -1.401298464324817e-45,
@@ -244,6 +246,25 @@ def test_the_reply_writer_declines_a_command_that_is_not_finite():
         args = {**ok, name: bad}
         assert writer.pack(m, 2000, args["u"], args["tau"], args["rates"], (math.nan,) * 4) is None, name
         assert m.seq == 0 and m.total_packets_sent == 0
+
+
+def test_the_reply_writer_declines_what_it_cannot_write_exactly():
+    """A stamp beyond 2**53 (the kernel works on float64 values) and diagnostics that are not all
+    floats (a plug-in's trace() with an int) go the struct path, which writes them exactly."""
+    writer = loopjit.ReplyWriter(VEHICLE)
+    group = codec.REPLY_GROUPS["torque"]
+    cmd = Command(40.0, np.array([0.1, 0.2, 0.3]), np.zeros(3))
+    for stamp, diag in ((2**53 + 1, (1.0, 2.0, 3.0, 4.0)), (2000, (0, 2.0, 3.0, 4.0))):
+        m, m_ref = _endpoint(CONTROLLER), _endpoint(CONTROLLER)
+        ours = writer.pack(m, stamp, cmd.u, cmd.tau, cmd.rates_sp, diag)
+        ref = group.pack(m_ref, (codec.setpoint_fields(cmd, stamp, "torque", codec.SetpointLimits(), VEHICLE),
+                                 codec.diagnostics_fields(diag, stamp)))
+        assert ref is not None and struct.unpack_from("<Q", ref, 10)[0] == stamp
+        if stamp > 2**53 or not NUMBA_INTERPRETED:
+            assert ours is None and m.seq == 0
+            assert writer.untyped == (stamp < 2**53)       # it declines from now on, at no cost
+        else:                                # interpreted, the int is simply a number: the same bytes
+            assert ours == ref
 
 
 def test_a_link_reads_through_the_compiled_reader_and_keeps_its_bookkeeping(tmp_path):
