@@ -8,6 +8,7 @@ import logging
 import os
 import signal
 import sys
+import threading
 import time
 import traceback
 from pathlib import Path
@@ -93,11 +94,38 @@ def _on_sigterm(signum, frame):
     raise Terminated()
 
 
+#: delay before an interrupt swallowed by a finalizer is sent again, s (:func:`_unraisable`)
+_RESEND_S = 0.002
+
+
+def _unraisable(hook):
+    """A ``sys.unraisablehook`` that does not let an interrupt be lost: a KeyboardInterrupt (Ctrl-C,
+    or :class:`Terminated`) raised while a finalizer ran (a ``__del__``, e.g. a Plant collected
+    mid-analysis) is swallowed by Python with a traceback; this sends the signal again from a
+    timer thread, ``_RESEND_S`` later, so that it is raised in the code that runs after the
+    finalizer (should that be another finalizer, the same happens again), and delegates
+    everything else to ``hook``."""
+    def resend(sig):
+        global _terminating
+        if sig == signal.SIGTERM:
+            _terminating = False
+        os.kill(os.getpid(), sig)
+
+    def on_unraisable(unraisable):
+        if isinstance(unraisable.exc_value, KeyboardInterrupt):
+            sig = signal.SIGTERM if isinstance(unraisable.exc_value, Terminated) else signal.SIGINT
+            threading.Timer(_RESEND_S, resend, (sig,)).start()
+        else:
+            hook(unraisable)
+    return on_unraisable
+
+
 def run_command(name: str, func, args: argparse.Namespace) -> int:
     """Run ``func(args)`` as ``helivs NAME``: the one place where user errors, signals and bugs
     become exit statuses (:data:`EXIT_CODES_TEXT`). SIGTERM raises :class:`Terminated` while it
-    runs."""
+    runs; an interrupt that lands in a finalizer is raised again (:func:`_unraisable`)."""
     previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    previous_hook, sys.unraisablehook = sys.unraisablehook, _unraisable(sys.unraisablehook)
     nl = "\n" if sys.stderr.isatty() else ""        # end a progress line drawn in place
     try:
         return func(args)
@@ -119,6 +147,7 @@ def run_command(name: str, func, args: argparse.Namespace) -> int:
         return EXIT_BUG
     finally:
         signal.signal(signal.SIGTERM, previous)
+        sys.unraisablehook = previous_hook
 
 
 LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s: %(message)s"

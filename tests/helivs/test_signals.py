@@ -136,3 +136,37 @@ def test_campaign_stops_without_worker_tracebacks(tmp_path):
     assert rc == 130, err
     assert "rerun with --resume" in err
     assert len(kids) >= 2                   # the two worker processes (and their nannies' helpers)
+
+
+_FINALIZER_PROBE = """
+import argparse, sys, time
+from helivs.commands import common
+
+class Finalized:
+    def __del__(self):             # as when the signal arrives while a __del__ runs (a Plant collected)
+        raise {exc}
+
+def work(args):
+    Finalized()                    # collected at once: Python ignores what its __del__ raised
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline:
+        pass
+    print("not interrupted", file=sys.stderr)
+    return 0
+
+sys.exit(common.run_command("probe", work, argparse.Namespace()))
+"""
+
+
+@pytest.mark.parametrize("exc, code, text", [("KeyboardInterrupt", 130, "helivs probe: interrupted"),
+                                             ("common.Terminated", 143, "helivs probe: terminated (SIGTERM)")])
+def test_an_interrupt_that_lands_in_a_finalizer_is_not_lost(exc, code, text):
+    """Python swallows an exception raised in ``__del__`` ("Exception ignored in ..."); a Ctrl-C or
+    SIGTERM that arrives while one runs was lost that way, and the command ran on to its end
+    (seen once in CI: `helivs stability` interrupted while a Plant was collected). run_command
+    raises it again."""
+    p = subprocess.run([sys.executable, "-c", _FINALIZER_PROBE.format(exc=exc)], capture_output=True, text=True,
+                       env={**os.environ, "PYTHONPATH": str(REPO)}, timeout=60,
+                       preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    assert p.returncode == code, p.stderr
+    assert p.stderr.strip().endswith(text) and "Traceback" not in p.stderr and "not interrupted" not in p.stderr
