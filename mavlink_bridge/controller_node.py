@@ -267,17 +267,12 @@ class ControllerNode:
         checks, belong to one state and nothing is half-collected; else its messages go through
         :meth:`_handle` one by one, which then decides as for any other."""
         g = self._group_us
-        if v.__class__ is np.ndarray:             # the compiled reader's (z, stamps): judged already
-            t_att, t_pos, t_feat = v[15], v[16], v[17]
-            if not self.fresh and abs(t_pos - t_att) < g and abs(t_feat - t_att) < g:
-                self._ready(v)
-                return
-        else:
-            t_att, t_pos, t_feat = codec.state_values_times(v)
-            if (not self.fresh and abs(t_pos - t_att) < g and abs(t_feat - t_att) < g
-                    and codec.state_values_problem(v, self.cfg.state_limits) is None):
-                self._ready(v)
-                return
+        judged = v.__class__ is np.ndarray        # the compiled reader's (z, stamps): judged already
+        t_att, t_pos, t_feat = v[15:18] if judged else codec.state_values_times(v)
+        if (not self.fresh and abs(t_pos - t_att) < g and abs(t_feat - t_att) < g
+                and (judged or codec.state_values_problem(v, self.cfg.state_limits) is None)):
+            self._ready(v)
+            return
         signed = self.link.cfg.signing_key is not None
         for m in codec.STATE_GROUP.messages(chunk, signed, signed):
             self._handle(m)

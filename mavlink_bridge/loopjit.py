@@ -305,8 +305,7 @@ class StateReader(_Group):
 
     def __init__(self, limits: codec.StateLimits, source: tuple[int, int]):
         super().__init__(codec.STATE_GROUP)
-        g = codec.STATE_GROUP
-        self.pos = np.array([*codec._MEASURED(range(g._unpackers[False].size)), codec._COUNT, codec._VISIBLE,
+        self.pos = np.array([*codec._MEASURED(range(self.plan[1])), codec._COUNT, codec._VISIBLE,
                              codec._T_ATT, codec._T_POS, codec._T_FEAT], np.int64)
         self.maxima = np.array(limits.state_maxima, float)
         self.src, self.comp = int(source[0]), int(source[1])

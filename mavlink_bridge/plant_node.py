@@ -510,6 +510,9 @@ class PlantNode:
         """Steps 0..n_steps; returns (diverged, reason)."""
         cfg, h = self.cfg, self.h
         lockstep = cfg.mode == "lockstep"
+        if self.points is None and self.link.cfg.signing_key is None:
+            self._writer = loopjit.StateWriter(plant.output_vector_names)
+            self._writer.warm_up()
         y = self.y_now = self._read(plant)
         bad = divergence_reason(y) or self.view.update(0.0, self._visible(y))
         if bad is None:
@@ -566,9 +569,6 @@ class PlantNode:
         if self.points is not None:
             pixels, _, visible = plant.features()
             y["points"] = (pixels, visible)
-        elif self._writer is None and self.link.cfg.signing_key is None:
-            self._writer = loopjit.StateWriter(plant.output_vector_names)
-            self._writer.warm_up()
         self._vector = (y, vec)
         return y
 
