@@ -21,7 +21,9 @@ the reference way and is judged and counted there, by name:
   when ``codec.reply_values`` finds nothing wrong with either (target, finite, in range; no
   infinite diagnostic, no negative norm).
 - :class:`StateWriter` (plant): the FMU's output vector at t -> the state datagram of
-  ``codec.state_fields`` (one feature point).
+  ``codec.state_fields`` (one feature point); with ``nominal=True`` only for a state that
+  ``run_core.direct.divergence_reason`` and the view watch pass (the plant node then publishes
+  before it judges).
 
 Nothing here is typed per field: every offset, type and position comes from the groups' tables
 (mavgen's output, through :mod:`mavlink_bridge.wire`) as integer *plans* passed to the compiled
@@ -43,6 +45,7 @@ from numba.core.errors import TypingError
 from controller.jit import njit
 from controller.types import Command
 from mavlink_bridge import codec, wire
+from run_core.direct import ATTITUDE_LIMIT_RAD, STATE_NAMES
 
 #: ``struct`` type characters of the loop's messages -> the plans' type codes (unsigned ints of
 #: 1, 2, 4, 8 bytes; float32; float64)
@@ -248,10 +251,21 @@ def _take_torque_reply(chunk, plan, src, comp, pos, lim, us0, us1, vals, out):
 
 
 @njit
-def _put_state(buf, plan, seq, src, comp, vals, y, ymap, tpos, ms, usec):
+def _put_state(buf, plan, seq, src, comp, vals, y, ymap, tpos, ms, usec, nominal, chk, att_max):
     """Plant: the state chunk of one step from the output vector ``y``: vals[ymap[2i]] =
     y[ymap[2i + 1]]; the times (``tpos[0:3]``: positions of the two time_boot_ms and of
-    time_usec) ``ms``, ``ms``, ``usec``; the visible bit (position ``tpos[3]``) from y[tpos[4]]."""
+    time_usec) ``ms``, ``ms``, ``usec``; the visible bit (position ``tpos[3]``) from y[tpos[4]].
+    With ``nominal``, False unless the state is nominal: y[chk[0:12]] (the plant state) all
+    finite, |y[chk[12]]| and |y[chk[13]]| (roll, pitch) <= ``att_max`` [rad], the feature
+    visible (``run_core.direct.divergence_reason`` None, ``ViewWatch`` without a word)."""
+    if nominal:
+        if not y[tpos[4]] > 0.5:
+            return False
+        for i in range(12):
+            if not np.isfinite(y[chk[i]]):
+                return False
+        if not (abs(y[chk[12]]) <= att_max and abs(y[chk[13]]) <= att_max):
+            return False
     for i in range(len(ymap) // 2):
         vals[ymap[2 * i]] = y[ymap[2 * i + 1]]
     vals[tpos[0]] = ms
@@ -436,13 +450,20 @@ class StateWriter(_Group):
         (vis,) = [j for j, (a, b) in enumerate(zip(seen, hidden)) if a != b]
         self.tpos = np.array([*ms, where[123456], vis, list(names).index("visible")], np.int64)
         self.vals[:] = seen
+        #: the nominal check's positions in y: the plant state (STATE_NAMES), then roll, pitch
+        self.chk = np.array([list(names).index(n) for n in (*STATE_NAMES, "phi", "theta")], np.int64)
     def warm_up(self) -> None:
-        _put_state(self.buf, self.plan, 0, 1, 1, self.vals, np.zeros(int(self.tpos[4]) + 1), self.ymap, self.tpos, 0, 0)
+        _put_state(self.buf, self.plan, 0, 1, 1, self.vals, np.zeros(int(self.tpos[4]) + 1), self.ymap, self.tpos,
+                   0, 0, True, self.chk, ATTITUDE_LIMIT_RAD)
 
-    def pack(self, mavlink, y: np.ndarray, t: float) -> bytes | None:
+    def pack(self, mavlink, y: np.ndarray, t: float, nominal: bool = False) -> bytes | None:
         """The chunk of codec.state_fields(outputs, t) for the output vector ``y``; advances
-        ``mavlink`` as FrameGroup.pack does; None (nothing advanced) to decline."""
+        ``mavlink`` as FrameGroup.pack does; None (nothing advanced) to decline. ``nominal``:
+        decline too unless the state is nominal, i.e. ``run_core.direct.divergence_reason``
+        finds nothing and the feature is visible (the plant node then publishes before it has
+        built the outputs dict and judged them)."""
         if not _put_state(self.buf, self.plan, mavlink.seq, mavlink.srcSystem, mavlink.srcComponent, self.vals,
-                          y, self.ymap, self.tpos, round(t * 1e3), round(t * 1e6)):
+                          y, self.ymap, self.tpos, round(t * 1e3), round(t * 1e6), nominal, self.chk,
+                          ATTITUDE_LIMIT_RAD):
             return None
         return self._sent(mavlink)

@@ -372,19 +372,38 @@ class PlantNode:
             outputs = {**outputs, "visible": 0.0}
             if points is not None:
                 points = (points[0], np.zeros(len(points[1]), bool))
-        self.published = stamp
-        self.sent_at = {stamp: time.perf_counter()}
         chunk = None
         if self._writer is not None and outputs is self._vector[0]:       # one point, not occluded
             chunk = self._writer.pack(self.link.mav, self._vector[1], t)
         if chunk is not None:
+            self._send_state(stamp, chunk)
+        else:
+            self._send_state(stamp, None, codec.state_fields(outputs, t, points))
+        return stamp
+
+    def _publish_nominal(self, vec: np.ndarray, t: float) -> bool:
+        """Publish the state of time t [s] from the output vector ``vec`` when it is nominal (the
+        compiled writer takes it: one feature point, visible and not occluded, no divergence:
+        loopjit.StateWriter.pack); False (nothing sent) otherwise. The bytes are publish()'s."""
+        if self._writer is None or (self.occluded is not None and self.occluded(t)):
+            return False
+        chunk = self._writer.pack(self.link.mav, vec, t, nominal=True)
+        if chunk is None:
+            return False
+        self._send_state(codec.stamp_usec(t), chunk)
+        return True
+
+    def _send_state(self, stamp: int, chunk: bytes | None, parts: tuple = ()) -> None:
+        """Send the state stamped ``stamp`` [us]: the compiled writer's ``chunk``, else ``parts``."""
+        self.published = stamp
+        self.sent_at = {stamp: time.perf_counter()}
+        if chunk is not None:
             self.link.send_chunk(codec.STATE_GROUP, chunk)     # the bytes send_group would send
         else:
-            self.link.send_group(codec.STATE_GROUP, codec.state_fields(outputs, t, points))
+            self.link.send_group(codec.STATE_GROUP, parts)
         if self._round_trip_us is not None:
             self.round_trips.add(self._round_trip_us)
             self._round_trip_us = None
-        return stamp
 
     # --- the setpoint timeout (real time) -------------------------------------------------
     def setpoint_timeout(self) -> float:
@@ -552,19 +571,27 @@ class PlantNode:
                 plant.do_step(h)
             except FMUError as exc:
                 return True, f"plant rejected the step: {exc}"
-            y = self.y_now = self._read(plant)
-            bad = divergence_reason(y) or self.view.update(t + h, self._visible(y))
-            if lockstep and self.failsafe is None and bad is None:
-                self.publish(y, t + h)
-                if self._pending is not None and self._pending[3] in self.diags:
-                    self._flush()          # while the controller computes the next step
+            publish, vec = lockstep and self.failsafe is None, plant.output_vector()
+            if publish and self._publish_nominal(vec, t + h):
+                # sent before the outputs are built and judged: it passed every judge they face
+                y = self.y_now = self._read(plant, vec)
+                bad = self.view.update(t + h, True)
+            else:
+                y = self.y_now = self._read(plant, vec)
+                bad = divergence_reason(y) or self.view.update(t + h, self._visible(y))
+                if publish and bad is None:
+                    self.publish(y, t + h)
+            if publish and bad is None and self._pending is not None and self._pending[3] in self.diags:
+                self._flush()              # while the controller computes the next step
         return False, "completed"
 
-    def _read(self, plant: Plant) -> dict:
-        """The FMU outputs by name; with several feature points also ``points`` = (pixels (n, 2)
-        px, visible (n,) bool) of Plant.features. The output vector they came from is kept for
-        :meth:`publish` (``_vector``)."""
-        vec = plant.output_vector()
+    def _read(self, plant: Plant, vec: np.ndarray | None = None) -> dict:
+        """The FMU outputs by name (of ``vec``, the output vector just read, if given); with
+        several feature points also ``points`` = (pixels (n, 2) px, visible (n,) bool) of
+        Plant.features. The output vector they came from is kept for :meth:`publish`
+        (``_vector``)."""
+        if vec is None:
+            vec = plant.output_vector()
         y = dict(zip(plant.output_vector_names, vec.tolist()))
         if self.points is not None:
             pixels, _, visible = plant.features()

@@ -15,6 +15,7 @@ from controller.types import Command
 from mavlink_bridge import codec, loopjit, wire
 from mavlink_bridge.link import Link, LinkConfig
 from mavlink_bridge.transport import MemoryTransport
+from run_core import direct as divergence
 
 mav = wire.mav
 NUMBA_INTERPRETED = os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0")
@@ -69,6 +70,37 @@ def test_the_state_writer_packs_the_reference_bytes_or_declines_where_it_decline
             assert (m.seq, m.total_packets_sent) == (seq, 0)       # nothing advanced
             declined += 1
     assert 0 < declined < 3000 and (declined > 300) == extreme or not extreme
+
+
+@pytest.mark.parametrize("extreme", [False, True], ids=["random", "extreme"])
+def test_the_nominal_state_writer_declines_exactly_what_the_plant_judges(extreme):
+    """pack(nominal=True): the same bytes as pack() when divergence_reason finds nothing and the
+    feature is visible, else None with nothing advanced (the plant node then judges the state)."""
+    rng = random.Random(5)
+    writer = loopjit.StateWriter(NAMES)
+    lim = divergence.ATTITUDE_LIMIT_RAD
+    taken = judged = 0
+    for k in range(3000):
+        o = _outputs(rng, extreme, wide=2.0)
+        for att in ("phi", "theta"):         # around the attitude limit, on both sides
+            if rng.random() < 0.3:
+                o[att] = rng.choice((lim, -lim, math.nextafter(lim, 2.0), -math.nextafter(lim, 2.0),
+                                     rng.uniform(-1.2, 1.2)))
+        t, seq = rng.randrange(0, 10**7) * 0.002, rng.randrange(256)
+        y = np.array([o[n] for n in NAMES])
+        m, m_plain = _endpoint(VEHICLE), _endpoint(VEHICLE)
+        m.seq = m_plain.seq = seq
+        ours, plain = writer.pack(m, y, t, nominal=True), writer.pack(m_plain, y, t)
+        nominal = divergence.divergence_reason(o) is None and o["visible"] > 0.5
+        if nominal and plain is not None:
+            assert ours == plain, (k, o)
+            assert (m.seq, m.total_packets_sent) == (m_plain.seq, m_plain.total_packets_sent)
+            taken += 1
+        else:
+            assert ours is None, (k, o, divergence.divergence_reason(o))
+            assert (m.seq, m.total_packets_sent) == (seq, 0)
+            judged += not nominal
+    assert taken > 300 and judged > 300
 
 
 def test_pymavlink_parses_the_written_state():
