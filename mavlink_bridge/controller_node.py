@@ -150,7 +150,7 @@ class ControllerNode:
         self._step_points = getattr(controller, "step_points", None)
         #: the compiled state reader and reply writer (mavlink_bridge.loopjit; unsigned links,
         #: one feature point; the writer in torque mode with the controller's trace())
-        self._reader = loopjit.StateReader(cfg.state_limits, cfg.target) if (
+        self._reader = loopjit.StateReader(cfg.state_limits, cfg.target, self._group_us) if (
             unsigned and self._step_points is None) else None
         self._writer = loopjit.ReplyWriter(cfg.target) if (
             unsigned and cfg.mode == "torque" and cfg.diagnostics and self._trace is not None) else None
@@ -266,16 +266,21 @@ class ControllerNode:
         array of z and the three stamps): ready at once when its three messages pass their
         checks, belong to one state and nothing is half-collected; else its messages go through
         :meth:`_handle` one by one, which then decides as for any other."""
-        g = self._group_us
-        judged = v.__class__ is np.ndarray        # the compiled reader's (z, stamps): judged already
-        t_att, t_pos, t_feat = v[15:18] if judged else codec.state_values_times(v)
-        if (not self.fresh and abs(t_pos - t_att) < g and abs(t_feat - t_att) < g
-                and (judged or codec.state_values_problem(v, self.cfg.state_limits) is None)):
+        # the compiled reader's (z, stamps) passed these checks, its stamps' window too
+        if not self.fresh and (v.__class__ is np.ndarray or self._one_state(v)):
             self._ready(v)
             return
         signed = self.link.cfg.signing_key is not None
         for m in codec.STATE_GROUP.messages(chunk, signed, signed):
             self._handle(m)
+
+    def _one_state(self, v: tuple) -> bool:
+        """True when the STATE_GROUP values ``v`` pass their checks and are stamped less than
+        ``state_window_s`` apart (one state)."""
+        g = self._group_us
+        t_att, t_pos, t_feat = codec.state_values_times(v)
+        return (abs(t_pos - t_att) < g and abs(t_feat - t_att) < g
+                and codec.state_values_problem(v, self.cfg.state_limits) is None)
 
     def _ready(self, v: tuple) -> None:
         """A complete state (STATE_GROUP values); a newer one replaces it before the step."""

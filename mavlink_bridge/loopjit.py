@@ -10,9 +10,9 @@ path for the **usual** case only, that declines (returns None) for anything else
 the reference way and is judged and counted there, by name:
 
 - :class:`StateReader` (controller): a state datagram -> the packed measurement z (15,) and the
-  three stamps, when :meth:`FrameGroup.unpack` would take it and
+  three stamps, when :meth:`FrameGroup.unpack` would take it,
   :func:`codec.state_values_problem`'s one-pass check passes (one visible feature, every value
-  finite and in range).
+  finite and in range) and its three stamps are within the node's state window.
 - :class:`ReplyWriter` (controller, torque mode): the Command and ``trace()`` answering a state
   -> the reply datagram :meth:`FrameGroup.pack` writes for ``codec.setpoint_fields`` +
   ``diagnostics_fields``, when the command is finite throughout (else the node's own check
@@ -182,11 +182,12 @@ def _write(buf, plan, seq, src, comp, vals):
 
 # --- compiled: the loop's three calls ---------------------------------------------------------
 @njit
-def _take_state(chunk, plan, src, comp, pos, maxima, vals, out):
+def _take_state(chunk, plan, src, comp, pos, maxima, window_us, vals, out):
     """Controller: a state chunk -> out[0:15] = the packed measurement z (MEASUREMENT_LAYOUT),
     out[15:18] = the stamps of ATTITUDE, LOCAL_POSITION_NED, IMAGE_FEATURES [us]; False to
-    decline. ``pos``: positions in the values of the 14 measured ones (``codec._MEASURED``),
-    of count, visible, and of the three times (ms, ms, us)."""
+    decline, also when LOCAL_POSITION_NED's or IMAGE_FEATURES' stamp is ``window_us`` or more
+    from ATTITUDE's. ``pos``: positions in the values of the 14 measured ones
+    (``codec._MEASURED``), of count, visible, and of the three times (ms, ms, us)."""
     if not _read(chunk, plan, src, comp, vals):
         return False
     if vals[pos[14]] != 1.0 or (np.int64(vals[pos[15]]) & 1) == 0:
@@ -200,7 +201,7 @@ def _take_state(chunk, plan, src, comp, pos, maxima, vals, out):
     out[15] = vals[pos[16]] * 1000.0
     out[16] = vals[pos[17]] * 1000.0
     out[17] = vals[pos[18]]
-    return True
+    return abs(out[16] - out[15]) < window_us and abs(out[17] - out[15]) < window_us
 
 
 @njit
@@ -315,10 +316,14 @@ class StateReader(_Group):
     limits : codec.StateLimits
     source : (int, int)
         The (system, component) every frame must come from.
+    window_us : float
+        Largest stamp difference within one state, us (the controller node's
+        ``state_window_s``): a state whose stamps differ by this much or more is declined.
     """
 
-    def __init__(self, limits: codec.StateLimits, source: tuple[int, int]):
+    def __init__(self, limits: codec.StateLimits, source: tuple[int, int], window_us: float = np.inf):
         super().__init__(codec.STATE_GROUP)
+        self.window_us = float(window_us)
         self.pos = np.array([*codec._MEASURED(range(self.plan[1])), codec._COUNT, codec._VISIBLE,
                              codec._T_ATT, codec._T_POS, codec._T_FEAT], np.int64)
         self.maxima = np.array(limits.state_maxima, float)
@@ -331,7 +336,7 @@ class StateReader(_Group):
         """A new (18,) array: z (15,) in MEASUREMENT_LAYOUT order, then the three stamps [us];
         None to decline (the reference path judges the chunk)."""
         out = np.empty(18)
-        if _take_state(chunk, self.plan, self.src, self.comp, self.pos, self.maxima, self.vals, out):
+        if _take_state(chunk, self.plan, self.src, self.comp, self.pos, self.maxima, self.window_us, self.vals, out):
             return out
         return None
 

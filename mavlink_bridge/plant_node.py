@@ -250,8 +250,9 @@ class PlantNode:
         array of a setpoint and diagnostics it found nothing wrong with): its setpoint, then its
         diagnostics, each judged as when it comes alone."""
         if v.__class__ is np.ndarray:
-            self._on_decoded_setpoint(codec.Setpoint(int(v[0]), float(v[1]), v[2:5], None))
-            self._keep_diagnostics(int(v[5]), float(v[6]), float(v[7]), float(v[8]), float(v[9]))
+            stamp, u, _, _, _, d_stamp, theta_hat_norm, e_norm, e1_u, e1_v = v.tolist()
+            self._on_decoded_setpoint(codec.Setpoint(int(stamp), u, v[2:5], None))
+            self._keep_diagnostics(int(d_stamp), theta_hat_norm, e_norm, e1_u, e1_v)
             return
         sp, (stamp, *diag) = codec.reply_values(self.cfg.controller_mode, v, self.cfg.limits, self.us)
         self._on_decoded_setpoint(sp)

@@ -172,6 +172,29 @@ def test_the_state_reader_takes_what_the_reference_takes_with_the_same_values(ex
     assert seen["taken"] > 100 and seen["declined"] > 100
 
 
+def test_the_state_reader_declines_stamps_outside_the_window_as_the_node_would():
+    """Three messages stamped apart (each from its own time): taken only when LOCAL_POSITION_NED
+    and IMAGE_FEATURES are less than the window from ATTITUDE, the controller node's own test."""
+    rng = random.Random(9)
+    window_us = 1000
+    reader = loopjit.StateReader(codec.StateLimits(), VEHICLE, window_us)
+    o = {**{n: 0.5 for n in NAMES}, "visible": 1.0}
+    taken = declined = 0
+    for k in range(600):
+        t0 = rng.randrange(1, 10**6) * 0.002
+        times = [t0 + rng.choice((0.0, 0.0005, -0.0005, 0.00099, 0.001, -0.001, 0.0011, 0.003)) for _ in range(3)]
+        times[0] = t0
+        parts = [codec.state_fields(o, t)[i] for i, t in enumerate(times)]
+        chunk = codec.STATE_GROUP.pack(_endpoint(VEHICLE), parts)
+        t_att, t_pos, t_feat = codec.state_values_times(codec.STATE_GROUP.unpack(chunk, False, bytes(VEHICLE)))
+        one = abs(t_pos - t_att) < window_us and abs(t_feat - t_att) < window_us
+        ours = reader.read(chunk)
+        assert (ours is not None) == one, (k, times)
+        taken, declined = taken + one, declined + (not one)
+    assert taken > 50 and declined > 50
+    assert loopjit.StateReader(codec.StateLimits(), VEHICLE).read(chunk) is not None   # no window: taken
+
+
 def test_the_state_reader_declines_a_stamp_that_a_float_cannot_hold():
     o = {n: 1.0 for n in NAMES}
     m = _endpoint(VEHICLE)
