@@ -138,7 +138,11 @@ def test_lockstep_hil_actuator_controls_applied_to_the_fmu():
         assert cmd.coll_deg == pytest.approx(decode_px4(controls).coll_deg, rel=1e-6)
         u = model.body.plant.get("u")
         assert u == pytest.approx(model.actuators.u) and model.body.plant.get("tau_z") == pytest.approx(model.actuators.tau[2])
-        assert u == pytest.approx(1.0 * model.vehicle.m * model.vehicle.g * cmd.coll_deg / 5.0)
+        # rotor speed n: 1 from the air start, lower when the first answer came late (the boot
+        # steps before it had no controls, rsc 0, and spooled the rotor down)
+        n = model.actuators.n
+        assert 0.5 < n <= 1.0
+        assert u == pytest.approx(n * model.vehicle.m * model.vehicle.g * cmd.coll_deg / 5.0)
     finally:
         server.close()
 
