@@ -457,6 +457,7 @@ class StateWriter(_Group):
         self.vals[:] = seen
         #: the nominal check's positions in y: the plant state (STATE_NAMES), then roll, pitch
         self.chk = np.array([list(names).index(n) for n in (*STATE_NAMES, "phi", "theta")], np.int64)
+
     def warm_up(self) -> None:
         _put_state(self.buf, self.plan, 0, 1, 1, self.vals, np.zeros(int(self.tpos[4]) + 1), self.ymap, self.tpos,
                    0, 0, True, self.chk, ATTITUDE_LIMIT_RAD)

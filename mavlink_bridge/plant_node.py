@@ -373,31 +373,34 @@ class PlantNode:
             outputs = {**outputs, "visible": 0.0}
             if points is not None:
                 points = (points[0], np.zeros(len(points[1]), bool))
-        chunk = None
+        sent, chunk = time.perf_counter(), None
         if self._writer is not None and outputs is self._vector[0]:       # one point, not occluded
             chunk = self._writer.pack(self.link.mav, self._vector[1], t)
         if chunk is not None:
-            self._send_state(stamp, chunk)
+            self._send_state(stamp, sent, chunk)
         else:
-            self._send_state(stamp, None, codec.state_fields(outputs, t, points))
+            self._send_state(stamp, sent, None, codec.state_fields(outputs, t, points))
         return stamp
 
     def _publish_nominal(self, vec: np.ndarray, t: float) -> bool:
         """Publish the state of time t [s] from the output vector ``vec`` when it is nominal (the
-        compiled writer takes it: one feature point, visible and not occluded, no divergence:
-        loopjit.StateWriter.pack); False (nothing sent) otherwise. The bytes are publish()'s."""
-        if self._writer is None or (self.occluded is not None and self.occluded(t)):
+        compiled writer takes it: one feature point, visible, no divergence, and no occlusion
+        scripted: loopjit.StateWriter.pack); False (nothing sent) otherwise. The bytes are
+        publish()'s."""
+        if self._writer is None or self.occluded is not None:   # (an occlusion is publish()'s)
             return False
+        sent = time.perf_counter()
         chunk = self._writer.pack(self.link.mav, vec, t, nominal=True)
         if chunk is None:
             return False
-        self._send_state(codec.stamp_usec(t), chunk)
+        self._send_state(codec.stamp_usec(t), sent, chunk)
         return True
 
-    def _send_state(self, stamp: int, chunk: bytes | None, parts: tuple = ()) -> None:
-        """Send the state stamped ``stamp`` [us]: the compiled writer's ``chunk``, else ``parts``."""
+    def _send_state(self, stamp: int, sent: float, chunk: bytes | None, parts: tuple = ()) -> None:
+        """Send the state stamped ``stamp`` [us] whose packing began at ``sent`` (perf_counter,
+        s: the start of its round trip): the compiled writer's ``chunk``, else ``parts``."""
         self.published = stamp
-        self.sent_at = {stamp: time.perf_counter()}
+        self.sent_at = {stamp: sent}
         if chunk is not None:
             self.link.send_chunk(codec.STATE_GROUP, chunk)     # the bytes send_group would send
         else:

@@ -7,6 +7,7 @@ import math
 import os
 import random
 import struct
+import time
 
 import numpy as np
 import pytest
@@ -77,7 +78,9 @@ def test_the_nominal_state_writer_declines_exactly_what_the_plant_judges(extreme
     """pack(nominal=True): the same bytes as pack() when divergence_reason finds nothing and the
     feature is visible, else None with nothing advanced (the plant node then judges the state)."""
     rng = random.Random(5)
-    writer = loopjit.StateWriter(NAMES)
+    names = [*NAMES, "thrust_extra", "rotor_extra"]       # the FMU's vector: more names, another order
+    rng.shuffle(names)
+    writer = loopjit.StateWriter(names)
     lim = divergence.ATTITUDE_LIMIT_RAD
     taken = judged = 0
     for k in range(3000):
@@ -86,8 +89,11 @@ def test_the_nominal_state_writer_declines_exactly_what_the_plant_judges(extreme
             if rng.random() < 0.3:
                 o[att] = rng.choice((lim, -lim, math.nextafter(lim, 2.0), -math.nextafter(lim, 2.0),
                                      rng.uniform(-1.2, 1.2)))
+        if rng.random() < 0.1:
+            o["visible"] = rng.choice((0.5, 0.51, math.nan))
+        o["thrust_extra"], o["rotor_extra"] = math.nan, 1e300     # not in the state: never judged
         t, seq = rng.randrange(0, 10**7) * 0.002, rng.randrange(256)
-        y = np.array([o[n] for n in NAMES])
+        y = np.array([o[n] for n in names])
         m, m_plain = _endpoint(VEHICLE), _endpoint(VEHICLE)
         m.seq = m_plain.seq = seq
         ours, plain = writer.pack(m, y, t, nominal=True), writer.pack(m_plain, y, t)
@@ -192,6 +198,10 @@ def test_the_state_reader_declines_stamps_outside_the_window_as_the_node_would()
         assert (ours is not None) == one, (k, times)
         taken, declined = taken + one, declined + (not one)
     assert taken > 50 and declined > 50
+    parts = list(codec.state_fields(o, 1.0))
+    parts[1] = codec.state_fields(o, 1.003)[1]
+    chunk = codec.STATE_GROUP.pack(_endpoint(VEHICLE), parts)
+    assert reader.read(chunk) is None
     assert loopjit.StateReader(codec.StateLimits(), VEHICLE).read(chunk) is not None   # no window: taken
 
 
@@ -393,3 +403,95 @@ def test_a_non_finite_command_is_never_sent_on_either_path(with_trace):
         got += item
     assert not any(m.get_msgId() == mav.MAVLINK_MSG_ID_THRUST_TORQUE_SETPOINT for m in got)
     assert any(m.get_msgId() == mav.MAVLINK_MSG_ID_HEARTBEAT for m in got)
+
+
+_LOOP_MESSAGES = {mav.MAVLINK_MSG_ID_ATTITUDE, mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mav.MAVLINK_MSG_ID_IMAGE_FEATURES,
+                  mav.MAVLINK_MSG_ID_THRUST_TORQUE_SETPOINT, mav.MAVLINK_MSG_ID_IBVS_DIAGNOSTICS}
+
+
+def _loop_frames(tlog):
+    """(msg id, source ids, payload) of the loop's messages in a tlog, in order. Left out: the
+    HEARTBEATs (they follow the wall clock) and the sequence numbers they shift, and everything
+    stamped 0 (the start-up handshake repeats the first state every 0.1 s of wall clock)."""
+    from mavlink_bridge import dialect
+    return [(m.get_msgId(), m.get_srcSystem(), m.get_srcComponent(), bytes(m.get_payload()))
+            for m in dialect.read_tlog(tlog) if m.get_msgId() in _LOOP_MESSAGES
+            and getattr(m, "time_usec", None) != 0 and getattr(m, "time_boot_ms", None) != 0]
+
+
+def test_publishing_first_sends_and_records_what_judging_first_does(tmp_path, monkeypatch):
+    """A lockstep run with the plant node's publish-first path (and the compiled readers and
+    writers) against the same run with every state judged before it is published: the same
+    frames in the same order, the same trajectory, the same counters."""
+    from mavlink_bridge.cosim import run_cosim
+    from mavlink_bridge.plant_node import PlantNode
+    from run_core.scenario import load_scenario
+
+    scenario = load_scenario("paper", duration_s=0.5)
+    original, taken = PlantNode._publish_nominal, []
+    monkeypatch.setattr(PlantNode, "_publish_nominal", lambda self, vec, t: taken.append(original(self, vec, t))
+                        or taken[-1])
+    first = run_cosim(scenario, tmp_path / "first", transport="memory", plots=False)
+    monkeypatch.setattr(PlantNode, "_publish_nominal", lambda self, vec, t: False)
+    judged = run_cosim(scenario, tmp_path / "judged", transport="memory", plots=False)
+    assert len(taken) == first["steps"] and all(taken)               # every state of the run went first
+    assert (tmp_path / "first" / "trajectory.csv").read_bytes() == (tmp_path / "judged" / "trajectory.csv").read_bytes()
+    frames = _loop_frames(tmp_path / "first" / "link.tlog")
+    assert len(frames) == 5 * first["steps"] and frames == _loop_frames(tmp_path / "judged" / "link.tlog")
+    for key in ("steps", "reason", "rejected_messages", "rejections", "stale_setpoints", "time_out_of_view_s",
+                "out_of_view_episodes", "failsafe"):
+        assert first[key] == judged[key], key
+    assert first["round_trip_us"]["n"] == judged["round_trip_us"]["n"] == first["steps"] + 1
+
+
+class _HoldController:
+    """A controller plug-in with the fast interfaces: a fixed command, its trace."""
+
+    def step_packed(self, t, z):
+        return Command(10.0, np.zeros(3), np.zeros(3))
+
+    def trace(self):
+        return (1.0, 2.0, 3.0, 4.0)
+
+    def diagnostics(self):
+        return {}
+
+
+def _serve_states(compiled: bool) -> tuple:
+    """A controller node served three whole state chunks (in the window, LOCAL_POSITION_NED 1.5 ms
+    off, in the window again) one after the other, then the end of the run: what it did."""
+    import threading
+
+    from mavlink_bridge.controller_node import ControllerNode, ControllerNodeConfig
+
+    a, b = MemoryTransport.pair()
+    vehicle = Link(a, LinkConfig(*VEHICLE))
+    node = ControllerNode(Link(b, LinkConfig(*CONTROLLER)), _HoldController(), ControllerNodeConfig(target=VEHICLE))
+    assert node._reader is not None
+    if not compiled:
+        node.link.expect_group(codec.STATE_GROUP, VEHICLE)           # the struct path only
+    result = {}
+    thread = threading.Thread(target=lambda: result.setdefault("status", node.run()))
+    thread.start()
+    o = {**{n: 0.5 for n in NAMES}, "visible": 1.0}
+    answered = []
+    for t, pos_off in ((0.002, 0.0005), (0.004, 0.0015), (0.006, 0.0)):
+        parts = list(codec.state_fields(o, t))
+        parts[1] = codec.state_fields(o, t + pos_off)[1]
+        vehicle.send_group(codec.STATE_GROUP, parts)
+        deadline = time.monotonic() + (0.3 if pos_off > 0.001 else 10.0)
+        while time.monotonic() < deadline:
+            got = [m.time_usec for m in vehicle.poll(0.01) if m.get_msgId() == mav.MAVLINK_MSG_ID_THRUST_TORQUE_SETPOINT]
+            answered += got
+            if got:
+                break
+    vehicle.send(codec.heartbeat("vehicle", active=False))
+    thread.join(10.0)
+    return (result.get("status"), node.steps, answered, dict(node.link.rejections), node.states_skipped,
+            node.last_stamp)
+
+
+def test_the_controller_node_treats_an_out_of_window_state_alike_with_and_without_the_compiled_reader():
+    compiled, reference = _serve_states(True), _serve_states(False)
+    assert compiled == reference
+    assert compiled[:3] == (0, 2, [2000, 6000])           # the 1.5 ms-off state is never stepped on
