@@ -256,16 +256,17 @@ def _put_state(buf, plan, seq, src, comp, vals, y, ymap, tpos, ms, usec, nominal
     """Plant: the state chunk of one step from the output vector ``y``: vals[ymap[2i]] =
     y[ymap[2i + 1]]; the times (``tpos[0:3]``: positions of the two time_boot_ms and of
     time_usec) ``ms``, ``ms``, ``usec``; the visible bit (position ``tpos[3]``) from y[tpos[4]].
-    With ``nominal``, False unless the state is nominal: y[chk[0:12]] (the plant state) all
-    finite, |y[chk[12]]| and |y[chk[13]]| (roll, pitch) <= ``att_max`` [rad], the feature
-    visible (``run_core.direct.divergence_reason`` None, ``ViewWatch`` without a word)."""
+    With ``nominal``, False unless the state is nominal: y[chk] (the plant state, STATE_NAMES
+    order) all finite, |roll| and |pitch| (its entries 6 and 7, as in
+    ``run_core.direct.packed_divergence_reason``) <= ``att_max`` [rad], the feature visible
+    (``divergence_reason`` None, ``ViewWatch`` without a word)."""
     if nominal:
         if not y[tpos[4]] > 0.5:
             return False
         for i in range(12):
             if not np.isfinite(y[chk[i]]):
                 return False
-        if not (abs(y[chk[12]]) <= att_max and abs(y[chk[13]]) <= att_max):
+        if not (abs(y[chk[6]]) <= att_max and abs(y[chk[7]]) <= att_max):
             return False
     for i in range(len(ymap) // 2):
         vals[ymap[2 * i]] = y[ymap[2 * i + 1]]
@@ -455,8 +456,8 @@ class StateWriter(_Group):
         (vis,) = [j for j, (a, b) in enumerate(zip(seen, hidden)) if a != b]
         self.tpos = np.array([*ms, where[123456], vis, list(names).index("visible")], np.int64)
         self.vals[:] = seen
-        #: the nominal check's positions in y: the plant state (STATE_NAMES), then roll, pitch
-        self.chk = np.array([list(names).index(n) for n in (*STATE_NAMES, "phi", "theta")], np.int64)
+        #: the nominal check's positions in y: the plant state (STATE_NAMES)
+        self.chk = np.array([list(names).index(n) for n in STATE_NAMES], np.int64)
 
     def warm_up(self) -> None:
         _put_state(self.buf, self.plan, 0, 1, 1, self.vals, np.zeros(int(self.tpos[4]) + 1), self.ymap, self.tpos,

@@ -373,13 +373,12 @@ class PlantNode:
             outputs = {**outputs, "visible": 0.0}
             if points is not None:
                 points = (points[0], np.zeros(len(points[1]), bool))
-        sent, chunk = time.perf_counter(), None
+        sent, chunk, parts = time.perf_counter(), None, ()
         if self._writer is not None and outputs is self._vector[0]:       # one point, not occluded
             chunk = self._writer.pack(self.link.mav, self._vector[1], t)
-        if chunk is not None:
-            self._send_state(stamp, sent, chunk)
-        else:
-            self._send_state(stamp, sent, None, codec.state_fields(outputs, t, points))
+        if chunk is None:
+            parts = codec.state_fields(outputs, t, points)
+        self._send_state(stamp, sent, chunk, parts)
         return stamp
 
     def _publish_nominal(self, vec: np.ndarray, t: float) -> bool:

@@ -371,15 +371,17 @@ def test_the_plan_covers_every_byte_of_each_payload():
             "12x" for _ in group.wires)) + sum(w._size for w in group.wires)
 
 
-class _NanController:
-    """A controller plug-in that goes wrong: a NaN thrust at its first step."""
+class _FixedController:
+    """A controller plug-in with the packed step: the same thrust ``u`` [N] at every step (NaN:
+    one that goes wrong), tau and rates zero; ``trace()`` if ``with_trace``."""
 
-    def __init__(self, with_trace: bool):
+    def __init__(self, u: float, with_trace: bool = True):
+        self.u = u
         if with_trace:
             self.trace = lambda: (1.0, 2.0, 3.0, 4.0)
 
     def step_packed(self, t, z):
-        return Command(math.nan, np.zeros(3), np.zeros(3))
+        return Command(self.u, np.zeros(3), np.zeros(3))
 
     def diagnostics(self):
         return {}
@@ -393,7 +395,7 @@ def test_a_non_finite_command_is_never_sent_on_either_path(with_trace):
 
     a, b = MemoryTransport.pair()
     vehicle = Link(a, LinkConfig(*VEHICLE))
-    node = ControllerNode(Link(b, LinkConfig(*CONTROLLER)), _NanController(with_trace),
+    node = ControllerNode(Link(b, LinkConfig(*CONTROLLER)), _FixedController(math.nan, with_trace),
                           ControllerNodeConfig(target=VEHICLE, startup_timeout_s=2.0))
     assert (node._writer is not None) == with_trace
     vehicle.send_group(codec.STATE_GROUP, codec.state_fields({**{n: 0.5 for n in NAMES}, "visible": 1.0}, 0.002))
@@ -444,19 +446,6 @@ def test_publishing_first_sends_and_records_what_judging_first_does(tmp_path, mo
     assert first["round_trip_us"]["n"] == judged["round_trip_us"]["n"] == first["steps"] + 1
 
 
-class _HoldController:
-    """A controller plug-in with the fast interfaces: a fixed command, its trace."""
-
-    def step_packed(self, t, z):
-        return Command(10.0, np.zeros(3), np.zeros(3))
-
-    def trace(self):
-        return (1.0, 2.0, 3.0, 4.0)
-
-    def diagnostics(self):
-        return {}
-
-
 def _serve_states(compiled: bool) -> tuple:
     """A controller node served three whole state chunks (in the window, LOCAL_POSITION_NED 1.5 ms
     off, in the window again) one after the other, then the end of the run: what it did."""
@@ -466,7 +455,7 @@ def _serve_states(compiled: bool) -> tuple:
 
     a, b = MemoryTransport.pair()
     vehicle = Link(a, LinkConfig(*VEHICLE))
-    node = ControllerNode(Link(b, LinkConfig(*CONTROLLER)), _HoldController(), ControllerNodeConfig(target=VEHICLE))
+    node = ControllerNode(Link(b, LinkConfig(*CONTROLLER)), _FixedController(10.0), ControllerNodeConfig(target=VEHICLE))
     assert node._reader is not None
     if not compiled:
         node.link.expect_group(codec.STATE_GROUP, VEHICLE)           # the struct path only
